@@ -1,0 +1,52 @@
+"""Configuration of voxelization, augmentation and batch sampling."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from emdjax import _validate as v
+
+
+@dataclasses.dataclass(frozen=True)
+class VoxelConfig:
+  """The paper's 32 x 32 x 16 voxel viewport (2 x 2 m in x, y; 0.25 m in z)."""
+
+  shape: tuple[int, int, int] = (32, 32, 16)
+  half_extent: float = 1.0  # x, y in [-1, 1) after periodic wrap
+  height: float = 0.25  # z in [0, 0.25); the paper's "z times 4"
+  occlusion: bool = False  # single top-down view (paper, Self-Occlusion)
+  # Extra points per grid cell edge sampled on the mesh so that a coarse simulation
+  # grid still gives a closed surface; 0 disables.
+  subdivide: int = 2
+
+  def __post_init__(self):
+    if (not isinstance(self.shape, tuple) or len(self.shape) != 3 or
+        not all(isinstance(s, int) and s >= 1 for s in self.shape)):
+      raise ValueError(f"VoxelConfig.shape must be a tuple of 3 positive ints, got {self.shape!r}")
+    v.positive(self, "half_extent", "height")
+    v.integer_at_least(self, "subdivide", 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+  """Training-batch composition and augmentation (paper, Data Augmentation, Training)."""
+
+  batch_size: int = 16
+  failures_per_batch: int = 2
+  step_probs: tuple[float, ...] = (1 / 7, 2 / 7, 4 / 7)
+  rotate: bool = True
+  mirror: bool = True
+  swap: bool = True
+  failures: bool = True
+
+  def __post_init__(self):
+    v.integer_at_least(self, "batch_size", 1)
+    v.integer_at_least(self, "failures_per_batch", 0)
+    if self.failures_per_batch > self.batch_size:
+      raise ValueError(
+          f"AugmentConfig.failures_per_batch ({self.failures_per_batch}) exceeds "
+          f"AugmentConfig.batch_size ({self.batch_size})")
+    if (not isinstance(self.step_probs, tuple) or not self.step_probs or
+        any(p < 0 for p in self.step_probs) or abs(sum(self.step_probs) - 1) > 1e-6):
+      raise ValueError(f"AugmentConfig.step_probs must be a non-empty tuple of "
+                       f"non-negative numbers summing to 1, got {self.step_probs!r}")

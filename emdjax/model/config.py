@@ -1,0 +1,38 @@
+"""Configuration of the EM*D network (paper, System Architecture and Table 1)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from emdjax import _validate as v
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """Encoder / manipulator / decoder architecture. Defaults: the paper's C4."""
+
+  features: tuple[int, ...] = (32, 32, 64, 128, 256, 512)  # encoder maps; decoder reversed
+  voxel_shape: tuple[int, int, int] = (32, 32, 16)
+  m_layers: int = 10  # layers of M counted as in Table 1 (input and output included)
+  residual: bool = True  # C1: False
+  action_every_layer: bool = True  # C0: False
+  discretize: bool = True  # C3: False
+  resolution: int = 16  # discretization grain: round(res * x) / res
+  conv_init: float = 0.05  # E and D weights ~ U[-conv_init, conv_init]
+  m_init: float = 0.001  # M weights ~ U[-m_init, m_init]
+  action_init: float = 0.05  # weights from M's action inputs
+  action_size: int = 6
+
+  def __post_init__(self):
+    if not isinstance(self.features, tuple) or not self.features or not all(
+        isinstance(f, int) and f >= 1 for f in self.features):
+      raise ValueError(f"ModelConfig.features must be a non-empty tuple of positive ints, "
+                       f"got {self.features!r}")
+    v.integer_at_least(self, "m_layers", 2)
+    v.integer_at_least(self, "resolution", 1)
+    v.integer_at_least(self, "action_size", 1)
+    v.positive(self, "conv_init", "m_init", "action_init")
+
+  @property
+  def latent_size(self) -> int:
+    return self.features[-1]

@@ -1,0 +1,1 @@
+"""emdjax.optim"""

@@ -1,0 +1,40 @@
+"""Configuration of the planner (paper, Planning Algorithm)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from emdjax import _validate as v
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanConfig:
+  """iRprop- search through EM^nD. Defaults: the paper's values."""
+
+  mode: str = "latent"  # "latent" (Figure 4B) or "voxel" (Figure 4A, the paper's *)
+  num_instances: int = 10
+  max_iterations: int = 100
+  patience: int = 25  # stop once every instance has been stagnant this long
+  eta_plus: float = 1.5
+  eta_minus: float = 0.33
+  step_init: float = 0.1
+  step_min: float = 1e-10
+  step_max: float = 0.1
+  # Random initial plans follow the data's action distribution.
+  grasp_range: float = 0.7  # grasp points uniform in [-r, r]^2
+  max_displacement: float = 1.4  # displacement uniform in [-d, d]^2
+  length_penalty: float = 0.0  # per-step penalty of plan_auto
+
+  def __post_init__(self):
+    v.one_of(self, "mode", ("latent", "voxel"))
+    for f in ("num_instances", "max_iterations", "patience"):
+      v.integer_at_least(self, f, 1)
+    v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",
+               "grasp_range", "max_displacement")
+    v.non_negative(self, "length_penalty")
+    if self.step_min > self.step_max:
+      raise ValueError(f"PlanConfig.step_min ({self.step_min}) exceeds PlanConfig.step_max "
+                       f"({self.step_max})")
+    if not self.step_min <= self.step_init <= self.step_max:
+      raise ValueError(f"PlanConfig.step_init ({self.step_init}) must lie in "
+                       f"[step_min, step_max] = [{self.step_min}, {self.step_max}]")

@@ -1,0 +1,96 @@
+"""Configuration of the cloth simulation and of dataset generation."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from emdjax import _validate as v
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+  """A square flexcomp cloth on a plane, and the paper's manipulation schedule.
+
+  Geometry and motion follow the paper (Data Generation); the physical parameters are
+  ours (MuJoCo differs from Blender) and were tuned by measurement: see BUILD_NOTES.md.
+  """
+
+  grid: int = 41  # vertices per side (the paper's mesh has 81)
+  size: float = 1.4  # cloth side length, metres
+  rest_height: float = 0.03  # z of the flat cloth
+  # Motion schedule (paper, Data Generation).
+  frame_dt: float = 1.0 / 24.0  # seconds per animation frame
+  lift_height: float = 0.15  # metres
+  speed: float = 0.02  # metres per frame, horizontal and vertical independently
+  settle_frames: int = 16
+  pick_radius: float = 0.025  # vertices within this xy distance of a grasp point are pinned
+  # Physics.
+  timestep: float = 0.004
+  mass: float = 1.0  # total cloth mass, kg
+  young: float = 1e5
+  poisson: float = 0.0
+  thickness: float = 1e-3
+  damping: float = 0.0
+  radius: float = 0.005  # collision radius of the flex, metres
+  friction: float = 1.0
+  solver_iterations: int = 20
+  ls_iterations: int = 10
+  selfcollide: bool = True
+  # Divergence checks.
+  max_abs_coord: float = 10.0  # metres; beyond this a state counts as diverged
+  rest_speed: float = 0.05  # m/s; max vertex speed allowed after settling
+
+  def __post_init__(self):
+    v.integer_at_least(self, "grid", 3)
+    v.positive(self, "size", "frame_dt", "lift_height", "speed", "pick_radius",
+               "timestep", "mass", "young", "thickness", "radius", "max_abs_coord",
+               "rest_speed")
+    v.non_negative(self, "rest_height", "damping", "friction", "poisson")
+    v.integer_at_least(self, "settle_frames", 0)
+    v.integer_at_least(self, "solver_iterations", 1)
+    v.integer_at_least(self, "ls_iterations", 1)
+    if self.timestep > self.frame_dt:
+      raise ValueError(
+          f"SimConfig.timestep ({self.timestep}) must not exceed SimConfig.frame_dt "
+          f"({self.frame_dt})")
+    if self.poisson >= 0.5:
+      raise ValueError(f"SimConfig.poisson must be < 0.5, got {self.poisson}")
+
+  @property
+  def num_vertices(self) -> int:
+    return self.grid * self.grid
+
+  @property
+  def spacing(self) -> float:
+    return self.size / (self.grid - 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerateConfig:
+  """Random manipulation sequences (paper, Data Generation)."""
+
+  num_train: int = 2000
+  num_test: int = 600
+  num_val: int = 300
+  length: int = 3  # manipulations per sequence
+  two_hand_prob: float = 0.5
+  max_displacement: float = 1.4  # displacement uniform in [-d, d]^2
+  grasp_mode: str = "any"  # "any" cloth vertex, or "outline": within outline_width of the outline
+  outline_width: float = 0.05
+  seed: int = 0
+
+  def __post_init__(self):
+    for f in ("num_train", "num_test", "num_val"):
+      v.integer_at_least(self, f, 0)
+    if self.num_sequences < 1:
+      raise ValueError("GenerateConfig needs at least one sequence "
+                       "(num_train + num_test + num_val >= 1)")
+    v.integer_at_least(self, "length", 1)
+    v.in_range(self, "two_hand_prob", 0.0, 1.0)
+    v.positive(self, "max_displacement", "outline_width")
+    v.one_of(self, "grasp_mode", ("any", "outline"))
+    v.integer_at_least(self, "seed", 0)
+
+  @property
+  def num_sequences(self) -> int:
+    return self.num_train + self.num_test + self.num_val

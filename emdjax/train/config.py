@@ -1,0 +1,32 @@
+"""Configuration of training (paper, Training)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from emdjax import _validate as v
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """Losses, update rule and schedule. Defaults: the paper's C4 at paper scale."""
+
+  losses: str = "s+c"  # "s+c" (C4), "s" (C5), "s+r" (C6)
+  optimizer: str = "manhattan"  # or "sgd" (C7)
+  learning_rate: float = 5e-5  # 5e-3 for C7
+  num_steps: int = 1_250_000
+  eval_every: int = 10_000
+  patience: int = 5  # evaluations without improvement before the lr is halved
+  lr_decay: float = 0.5
+  log_every: int = 1_000
+  checkpoint_every: int = 10_000
+  seed: int = 0
+
+  def __post_init__(self):
+    v.one_of(self, "losses", ("s+c", "s", "s+r"))
+    v.one_of(self, "optimizer", ("manhattan", "sgd"))
+    v.positive(self, "learning_rate")
+    v.in_range(self, "lr_decay", 1e-6, 1.0)
+    for f in ("num_steps", "eval_every", "patience", "log_every", "checkpoint_every"):
+      v.integer_at_least(self, f, 1)
+    v.integer_at_least(self, "seed", 0)
