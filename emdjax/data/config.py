@@ -15,8 +15,10 @@ class VoxelConfig:
   half_extent: float = 1.0  # x, y in [-1, 1) after periodic wrap
   height: float = 0.25  # z in [0, 0.25); the paper's "z times 4"
   occlusion: bool = False  # single top-down view (paper, Self-Occlusion)
-  # Extra points per grid cell edge sampled on the mesh so that a coarse simulation
-  # grid still gives a closed surface; 0 disables.
+  # Extra points per grid-cell edge sampled on the mesh (bilinear in each grid quad)
+  # so that a coarse simulation grid still gives a closed surface; 0 disables. The
+  # default suits the 41 x 41 grid of a 1.4 m cloth (0.035 m -> 0.0117 m, below the
+  # 0.0156 m voxel height); ``voxel.subdivision_for`` gives it for other grids.
   subdivide: int = 2
 
   def __post_init__(self):
@@ -38,10 +40,19 @@ class AugmentConfig:
   mirror: bool = True
   swap: bool = True
   failures: bool = True
+  # A failure-to-grasp point has no mesh point within this xy distance (periodic in
+  # the viewport), metres; twice the simulator's pick radius (SimConfig.pick_radius).
+  off_cloth_radius: float = 0.05
+  # Uniform candidates drawn per failure grasp point; the first one off the cloth is
+  # taken (the cloth covers at most ~60% of the viewport, so 32 all on the cloth has
+  # probability < 1e-7; then the candidate farthest from the cloth is taken).
+  num_candidates: int = 32
 
   def __post_init__(self):
     v.integer_at_least(self, "batch_size", 1)
     v.integer_at_least(self, "failures_per_batch", 0)
+    v.positive(self, "off_cloth_radius")
+    v.integer_at_least(self, "num_candidates", 1)
     if self.failures_per_batch > self.batch_size:
       raise ValueError(
           f"AugmentConfig.failures_per_batch ({self.failures_per_batch}) exceeds "
