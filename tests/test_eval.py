@@ -1,0 +1,90 @@
+"""Tests of metrics, provenance tables, paper numbers and figures."""
+
+import csv
+import os
+
+import numpy as np
+import pytest
+
+from emdjax.eval import figures, metrics, paper, tables
+
+
+def test_binary_error_matches_numpy():
+  r = np.random.default_rng(0)
+  pred = r.uniform(-0.2, 1.2, (32, 32, 16)).astype(np.float32)
+  target = (r.uniform(size=(32, 32, 16)) > 0.9).astype(np.float32)
+  ref = np.mean(np.abs(np.round(np.clip(pred, 0, 1)) - target))
+  np.testing.assert_allclose(float(metrics.binary_error(pred, target)), ref, rtol=1e-6)
+  # For binary states the binary error equals the MSE (paper, Results-Planning).
+  other = (r.uniform(size=(32, 32, 16)) > 0.8).astype(np.float32)
+  np.testing.assert_allclose(float(metrics.binary_error(other, target)),
+                             float(metrics.mse(other, target)), rtol=1e-6)
+
+
+def test_mse_clips_prediction():
+  target = np.zeros((2, 2, 2), np.float32)
+  pred = np.full((2, 2, 2), -1.0, np.float32)
+  assert float(metrics.mse(pred, target)) == 0.0
+  assert float(metrics.mse(np.full((2, 2, 2), 2.0), target)) == 1.0
+
+
+def test_summarize():
+  s = metrics.summarize([1.0, 2.0, 3.0, 10.0])
+  assert s == {"mean": 4.0, "std": pytest.approx(np.std([1, 2, 3, 10])), "median": 2.5, "n": 4}
+  with pytest.raises(ValueError, match="at least one"):
+    metrics.summarize([])
+  with pytest.raises(ValueError, match="non-finite"):
+    metrics.summarize([1.0, float("nan")])
+
+
+def test_paper_numbers_transcribed():
+  assert paper.TABLE3["test"]["C4"]["mse"]["pred"] == (0.0107, 0.0047)
+  assert paper.TABLE3["train"]["C6"]["binary"]["rec_before"] == (0.00198, 0.0019)
+  assert paper.TABLE4["test"]["C4"]["3-0"] == {"mean": 0.0236, "std": 0.0063, "median": 0.0226}
+  assert paper.TABLE4["train"]["C4-occ"]["1-0"]["mean"] == 0.0131
+  assert paper.TABLE5["C4"][3] == (2.30, 0.52)
+  for split in ("test", "train"):
+    assert set(paper.TABLE3[split]) == {f"C{i}" for i in range(8)}
+    for row in paper.TABLE4[split].values():
+      assert set(row) == set(paper.KINDS)
+
+
+def test_table_written_with_provenance_and_no_overwrite(tmp_path):
+  prov = tables.provenance([3], extra={"dataset": "x"}, argv=["experiments/foo.py", "--a=1"])
+  paths = tables.write(tmp_path, "t", "Title", ["a", "b"], [[1, 0.5], ["x", 2.0]], prov)
+  md = paths[0].read_text()
+  assert md.startswith("# Title\n\nCommand: `python experiments/foo.py --a=1`")
+  assert "| 1 | 0.5 |" in md and "Seeds: 3" in md and "jax" in md
+  with open(paths[1]) as f:
+    rows = [r for r in csv.reader(f) if r and not r[0].startswith("#")]
+  assert rows == [["a", "b"], ["1", "0.5"], ["x", "2.0"]]
+  before = paths[0].read_text()
+  with pytest.raises(FileExistsError, match="refusing to overwrite"):
+    tables.write(tmp_path, "t", "Other", ["a"], [[1]], prov)
+  assert paths[0].read_text() == before
+  tables.write(tmp_path, "t", "Other", ["a"], [[1]], prov, overwrite=True)
+  assert paths[0].read_text().startswith("# Other")
+  with pytest.raises(ValueError, match="cells"):
+    tables.write(tmp_path, "u", "T", ["a", "b"], [[1]], prov)
+  assert not os.path.exists(tmp_path / "u.md")
+
+
+def test_figures_write_pngs(tmp_path):
+  r = np.random.default_rng(1)
+  vox = [(r.uniform(size=(32, 32, 16)) > 0.9).astype(np.float32) for _ in range(2)]
+  acts = [np.array([0.1, 0.2, -0.3, 0.4, 0.5, -0.5], np.float32)] * 2
+  p1 = figures.prediction_rows(tmp_path / "pred.png", vox, vox, vox, vox, acts, [0.1, 0.2])
+  p2 = figures.plan_rows(tmp_path / "plan.png", vox, vox, [np.stack(acts)] * 2,
+                         [np.stack(vox)] * 2, vox, [0.01, 0.02])
+  losses = np.abs(r.normal(size=(10, 100)))
+  losses[:, 60:] = np.nan
+  p3 = figures.search_progress(tmp_path / "search.png", losses)
+  recs = [{"kind": "train", "step": s, "loss_s": 1.0 / s, "loss_c": 0.5 / s} for s in range(1, 9)]
+  recs += [{"kind": "eval", "step": 4, "val_loss_s": 0.3}]
+  p4 = figures.training_curves(tmp_path / "curves.png", recs)
+  for p in (p1, p2, p3, p4):
+    with open(p, "rb") as f:
+      assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  with pytest.raises(ValueError, match="topdown"):
+    figures.topdown(np.zeros((4, 4)))
+  np.testing.assert_allclose(figures.topdown(vox[0]), vox[0].mean(2).T)
