@@ -9,7 +9,15 @@ from emdjax import _validate as v
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-  """Encoder / manipulator / decoder architecture. Defaults: the paper's C4."""
+  """Encoder / manipulator / decoder architecture. Defaults: the paper's C4.
+
+  Where the paper is silent (see notes/model_notes.md for the measurements):
+  z is zero-padded (only x and y are periodic); the decoder up-samples with a
+  periodic transposed convolution (``upsample="transpose"``) or by repeating voxels
+  before a periodic stride-1 convolution (``"resize"``); its last layer applies
+  ``decoder_output`` ("tanh" like every other layer, or "clip" to [0, 1]); biases
+  exist and start at zero.
+  """
 
   features: tuple[int, ...] = (32, 32, 64, 128, 256, 512)  # encoder maps; decoder reversed
   voxel_shape: tuple[int, int, int] = (32, 32, 16)
@@ -22,16 +30,24 @@ class ModelConfig:
   m_init: float = 0.001  # M weights ~ U[-m_init, m_init]
   action_init: float = 0.05  # weights from M's action inputs
   action_size: int = 6
+  upsample: str = "transpose"  # decoder up-convolution: "transpose" or "resize"
+  decoder_output: str = "tanh"  # decoder's last activation: "tanh" or "clip" ([0, 1])
 
   def __post_init__(self):
     if not isinstance(self.features, tuple) or not self.features or not all(
         isinstance(f, int) and f >= 1 for f in self.features):
       raise ValueError(f"ModelConfig.features must be a non-empty tuple of positive ints, "
                        f"got {self.features!r}")
+    if (not isinstance(self.voxel_shape, tuple) or len(self.voxel_shape) != 3 or
+        not all(isinstance(s, int) and s >= 1 for s in self.voxel_shape)):
+      raise ValueError(f"ModelConfig.voxel_shape must be a tuple of 3 positive ints, "
+                       f"got {self.voxel_shape!r}")
     v.integer_at_least(self, "m_layers", 2)
     v.integer_at_least(self, "resolution", 1)
     v.integer_at_least(self, "action_size", 1)
     v.positive(self, "conv_init", "m_init", "action_init")
+    v.one_of(self, "upsample", ("transpose", "resize"))
+    v.one_of(self, "decoder_output", ("tanh", "clip"))
 
   @property
   def latent_size(self) -> int:

@@ -21,12 +21,17 @@ class TrainConfig:
   log_every: int = 1_000
   checkpoint_every: int = 10_000
   seed: int = 0
+  # Execution only (no effect on the numbers): training steps per jitted call (a
+  # lax.scan with the batch sampling inside) and validation examples per chunk.
+  steps_per_call: int = 100
+  eval_batch_size: int = 64
 
   def __post_init__(self):
     v.one_of(self, "losses", ("s+c", "s", "s+r"))
     v.one_of(self, "optimizer", ("manhattan", "sgd"))
     v.positive(self, "learning_rate")
     v.in_range(self, "lr_decay", 1e-6, 1.0)
-    for f in ("num_steps", "eval_every", "patience", "log_every", "checkpoint_every"):
+    for f in ("num_steps", "eval_every", "patience", "log_every", "checkpoint_every",
+              "steps_per_call", "eval_batch_size"):
       v.integer_at_least(self, f, 1)
     v.integer_at_least(self, "seed", 0)

@@ -1,0 +1,288 @@
+"""The EM*D net: encoder E, manipulation module M, decoder D, and the EM^nD chain.
+
+All public functions take unbatched inputs and a ``ModelConfig``; ``jax.vmap``
+batches them, e.g. ``jax.vmap(encode, in_axes=(None, 0, None))(params, voxels, cfg)``.
+Parameters are a plain dict ``{"encoder": ..., "manipulator": ..., "decoder": ...}``
+of arrays (Flax Linen ``params`` collections), usable inside any JAX code.
+
+Manipulation module M (paper Figure 2, Table 1). ``m_layers`` counts layers as
+Table 1 does, input and output included, so M has ``m_layers - 1`` weight
+transitions. The input layer is ``[latent (blue) | action (yellow)]``; each hidden
+layer is ``[blue | green | yellow]`` (512 + 512 + 6; no yellow in C0); the output
+layer is blue only. Transition ``k`` computes ``a = tanh(W_k [blue | green] + U_k
+action + b_k)``; the blue section becomes ``blue + a_blue`` (fixed identity
+connections; ``residual=False``, C1: ``a_blue``), green becomes ``a_green``, yellow
+is the action again (C0: ``U_k`` exists only for ``k = 0``). With every mutable
+weight and bias zero, M passes its input through. ``W`` and ``b`` start at
+U[-m_init, m_init] and zero, ``U`` at U[-action_init, action_init].
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from emdjax.model import layers
+from emdjax.model.config import ModelConfig
+
+Params = dict[str, Any]
+MODULES = ("encoder", "manipulator", "decoder")
+
+
+class Encoder(nn.Module):
+  """E: ``[N, X, Y, Z, 1]`` voxels -> ``[N, latent]`` (before discretization)."""
+
+  config: ModelConfig
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    cfg = self.config
+    for layer, features in enumerate(cfg.features):
+      x = jnp.tanh(layers.PeriodicConv(features, layers.encoder_strides(layer), cfg.conv_init,
+                                       name=f"conv_{layer}")(x))
+    return x.reshape(x.shape[0], -1)
+
+
+class Decoder(nn.Module):
+  """D: ``[N, latent]`` -> ``[N, X, Y, Z]`` voxels, mirroring the encoder."""
+
+  config: ModelConfig
+
+  @nn.compact
+  def __call__(self, latent: jax.Array) -> jax.Array:
+    cfg = self.config
+    n = len(cfg.features)
+    shapes = layers.encoder_shapes(cfg.voxel_shape, n)
+    x = latent.reshape((latent.shape[0],) + shapes[-1] + (-1,))
+    out_features = tuple(reversed(cfg.features[:-1])) + (1,)
+    for layer, features in enumerate(out_features):
+      x = layers.PeriodicUpConv(features, shapes[n - 1 - layer], cfg.upsample, cfg.conv_init,
+                                name=f"upconv_{layer}")(x)
+      if layer < n - 1 or cfg.decoder_output == "tanh":
+        x = jnp.tanh(x)
+      else:
+        x = jnp.clip(x, 0.0, 1.0)
+    return x[..., 0]
+
+
+class Manipulator(nn.Module):
+  """M: ``[N, latent]``, ``[N, action]`` -> ``[N, latent]`` (before discretization)."""
+
+  config: ModelConfig
+
+  @nn.compact
+  def __call__(self, latent: jax.Array, action: jax.Array) -> jax.Array:
+    cfg = self.config
+    size = cfg.latent_size
+    num = cfg.m_layers - 1
+    blue, green = latent, None
+    for k in range(num):
+      width = size if k == num - 1 else 2 * size
+      inputs = blue if green is None else jnp.concatenate([blue, green], axis=-1)
+      z = nn.Dense(width, kernel_init=layers.uniform(cfg.m_init), name=f"state_{k}")(inputs)
+      if k == 0 or cfg.action_every_layer:
+        z = z + nn.Dense(width, use_bias=False, kernel_init=layers.uniform(cfg.action_init),
+                         name=f"action_{k}")(action)
+      a = jnp.tanh(z)
+      blue = blue + a[..., :size] if cfg.residual else a[..., :size]
+      green = a[..., size:]
+    return blue
+
+
+class Model(NamedTuple):
+  """The three modules as unbatched functions with the configuration bound."""
+
+  encode: Callable  # (params, voxels [X, Y, Z]) -> latent [L]
+  manipulate: Callable  # (params, latent [L], action [A]) -> latent [L]
+  decode: Callable  # (params, latent [L]) -> voxels [X, Y, Z]
+
+
+def _check_shape(name: str, x: jax.typing.ArrayLike, shape: tuple[int, ...]) -> jax.Array:
+  x = jnp.asarray(x)
+  if x.shape != tuple(shape):
+    raise ValueError(f"{name} must have shape {tuple(shape)} (unbatched; use jax.vmap for "
+                     f"batches), got {x.shape}")
+  return x
+
+
+def _flax_init(key: jax.Array, config: ModelConfig) -> Params:
+  k_enc, k_man, k_dec = jax.random.split(key, 3)
+  # float32 dummies: parameters are float32 whatever the default dtype (x64 mode).
+  voxels = jnp.zeros((1,) + config.voxel_shape + (1,), jnp.float32)
+  latent = jnp.zeros((1, config.latent_size), jnp.float32)
+  action = jnp.zeros((1, config.action_size), jnp.float32)
+  return {
+      "encoder": Encoder(config).init(k_enc, voxels)["params"],
+      "manipulator": Manipulator(config).init(k_man, latent, action)["params"],
+      "decoder": Decoder(config).init(k_dec, latent)["params"],
+  }
+
+
+def _init_scale(path: tuple[Any, ...], config: ModelConfig) -> float:
+  """The paper's U[-scale, scale] range of one parameter (biases: 0)."""
+  module, layer, name = (getattr(p, "key", p) for p in path)
+  if name == "bias":
+    return 0.0
+  if module != "manipulator":
+    return config.conv_init
+  return config.action_init if layer.startswith("action_") else config.m_init
+
+
+def abstract_params(config: ModelConfig) -> Params:
+  """``jax.ShapeDtypeStruct`` tree of the parameters of ``config`` (no computation)."""
+  return jax.eval_shape(functools.partial(_flax_init, config=config), jax.random.key(0))
+
+
+def init(key: jax.Array, config: ModelConfig) -> Params:
+  """Initial parameters ``{"encoder", "manipulator", "decoder"}``.
+
+  Weights ~ U[-s, s] with the paper's ranges (E, D: ``conv_init``; M: ``m_init``,
+  from the action inputs ``action_init``), biases zero. All of them are cut from one
+  uniform draw (one RNG call compiles fast, where one per parameter takes tens of
+  seconds on a small CPU); the modules' own initializers give the same ranges.
+  """
+  shapes = abstract_params(config)
+  flat, treedef = jax.tree_util.tree_flatten_with_path(shapes)
+  total = sum(int(np.prod(s.shape)) for _, s in flat)
+  noise = jax.random.uniform(key, (total,), jnp.float32, -1.0, 1.0)
+  leaves, offset = [], 0
+  for path, s in flat:
+    size = int(np.prod(s.shape))
+    leaves.append(noise[offset:offset + size].reshape(s.shape) * _init_scale(path, config))
+    offset += size
+  return jax.tree.unflatten(treedef, leaves)
+
+
+def encode(params: Params, voxels: jax.typing.ArrayLike, config: ModelConfig) -> jax.Array:
+  """E (eq. 1), discretized unless ``config.discretize`` is False.
+
+  Args:
+    params: model parameters (``init``).
+    voxels: [X, Y, Z] float occupancy in [0, 1], ``config.voxel_shape``.
+    config: the model configuration.
+
+  Returns:
+    latent: [L] with ``L = config.latent_size``.
+  """
+  voxels = _check_shape("voxels", voxels, config.voxel_shape)
+  latent = Encoder(config).apply({"params": params["encoder"]}, voxels[None, ..., None])[0]
+  return layers.discretize(latent, config.resolution) if config.discretize else latent
+
+
+def manipulate(params: Params, latent: jax.typing.ArrayLike, action: jax.typing.ArrayLike,
+               config: ModelConfig) -> jax.Array:
+  """M (eq. 2), discretized unless ``config.discretize`` is False.
+
+  Args:
+    params: model parameters.
+    latent: [L] encoded state.
+    action: [A] manipulation ``(g1x, g1y, g2x, g2y, dx, dy)``.
+    config: the model configuration.
+
+  Returns:
+    latent: [L], the predicted encoding of the resulting state.
+  """
+  latent = _check_shape("latent", latent, (config.latent_size,))
+  action = _check_shape("action", action, (config.action_size,))
+  out = Manipulator(config).apply({"params": params["manipulator"]}, latent[None],
+                                  action[None])[0]
+  return layers.discretize(out, config.resolution) if config.discretize else out
+
+
+def decode(params: Params, latent: jax.typing.ArrayLike, config: ModelConfig) -> jax.Array:
+  """D (eq. 3).
+
+  Args:
+    params: model parameters.
+    latent: [L].
+    config: the model configuration.
+
+  Returns:
+    voxels: [X, Y, Z] float; in (-1, 1) for ``decoder_output="tanh"``, [0, 1] for
+    ``"clip"``.
+  """
+  latent = _check_shape("latent", latent, (config.latent_size,))
+  return Decoder(config).apply({"params": params["decoder"]}, latent[None])[0]
+
+
+def rollout(params: Params, latent: jax.typing.ArrayLike, actions: jax.typing.ArrayLike,
+            config: ModelConfig) -> jax.Array:
+  """M applied ``n`` times in a ``lax.scan`` (``n`` static, from ``actions``' shape).
+
+  Args:
+    params: model parameters.
+    latent: [L] start encoding.
+    actions: [n, A] manipulations, applied in order.
+    config: the model configuration.
+
+  Returns:
+    latents: [n, L]; row ``i`` is the encoding after manipulation ``i``.
+  """
+  latent = _check_shape("latent", latent, (config.latent_size,))
+  actions = jnp.asarray(actions)
+  if actions.ndim != 2 or actions.shape[1] != config.action_size:
+    raise ValueError(f"actions must have shape [n, {config.action_size}], got {actions.shape}")
+
+  def step(c, action):
+    c = manipulate(params, c, action, config)
+    return c, c
+
+  return jax.lax.scan(step, latent, actions)[1]
+
+
+def predict(params: Params, voxels: jax.typing.ArrayLike, actions: jax.typing.ArrayLike,
+            config: ModelConfig) -> jax.Array:
+  """``D(M^n(E(s)))``: the predicted state after ``n`` manipulations.
+
+  Args:
+    params: model parameters.
+    voxels: [X, Y, Z] start state.
+    actions: [n, A] manipulations (``n = 0`` gives the reconstruction ``D(E(s))``).
+    config: the model configuration.
+
+  Returns:
+    voxels: [X, Y, Z] predicted final state.
+  """
+  latent = encode(params, voxels, config)
+  actions = jnp.asarray(actions)
+  if actions.ndim == 2 and actions.shape[0] == 0 and actions.shape[1] == config.action_size:
+    return decode(params, latent, config)
+  return decode(params, rollout(params, latent, actions, config)[-1], config)
+
+
+def make_model(config: ModelConfig) -> Model:
+  """The ``Model`` of ``config``: ``encode``, ``manipulate``, ``decode`` bound to it."""
+  return Model(encode=functools.partial(encode, config=config),
+               manipulate=functools.partial(manipulate, config=config),
+               decode=functools.partial(decode, config=config))
+
+
+def param_count(params: Params) -> int:
+  """Number of scalar parameters."""
+  return sum(int(x.size) for x in jax.tree.leaves(params))
+
+
+def check_params(params: Params, config: ModelConfig) -> None:
+  """Raises ValueError naming the first leaf whose path, shape or dtype differs from
+  the parameters of ``config`` (e.g. parameters of another configuration)."""
+  want = dict(jax.tree_util.tree_flatten_with_path(abstract_params(config))[0])
+  try:
+    have = dict(jax.tree_util.tree_flatten_with_path(params)[0])
+  except Exception as e:  # not a pytree at all
+    raise ValueError(f"params is not a parameter tree: {e}") from e
+  name = jax.tree_util.keystr
+  missing = [name(p) for p in want if p not in have]
+  extra = [name(p) for p in have if p not in want]
+  if missing or extra:
+    raise ValueError(f"params do not match the ModelConfig: missing {missing[:5]}, "
+                     f"unexpected {extra[:5]}")
+  for path, w in want.items():
+    h = have[path]
+    if tuple(jnp.shape(h)) != w.shape or jnp.result_type(h) != w.dtype:
+      raise ValueError(f"params{name(path)} has shape {tuple(jnp.shape(h))} "
+                       f"{jnp.result_type(h)}, the ModelConfig needs {w.shape} {w.dtype}")

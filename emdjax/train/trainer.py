@@ -1,0 +1,357 @@
+"""Training of the EM*D net (paper, Training): jitted steps, plateau halving, best keeping.
+
+``train`` runs one named experiment end to end in a ``workdir``:
+
+- Steps run ``TrainConfig.steps_per_call`` at a time inside one jitted
+  ``lax.scan`` that also samples the batches (``sample_fn(data, key)``), with the
+  state's buffers donated. The batch key of step ``t`` is
+  ``rng.step_key(rng.stream(seed, "augment"), t)``, so the numbers do not depend on
+  how steps are grouped into calls, and a resumed run repeats the uninterrupted one.
+- Every ``eval_every`` steps ``loss_s`` is evaluated on the whole validation set (in
+  fixed-size chunks: one compilation). A strictly lower value is a new best: its
+  parameters are saved as the validation-best checkpoint. After ``patience``
+  evaluations in a row without a new best at the same learning rate, the rate is
+  multiplied by ``lr_decay`` and the counter restarts. The rate lives in the
+  optimizer state (``optax.inject_hyperparams``), so changing it does not recompile.
+- Metrics go to ``workdir/metrics.jsonl`` and ``workdir/curves.png``; a tqdm bar
+  shows steps/s and the latest losses.
+- A non-finite loss stops training with ``TrainingDiverged``; nothing after the last
+  good checkpoint is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import TYPE_CHECKING, Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from emdjax import rng
+from emdjax.model import emd
+from emdjax.model.config import ModelConfig
+from emdjax.optim import manhattan
+from emdjax.train import checkpoint
+from emdjax.train import losses as losses_lib
+from emdjax.train.config import TrainConfig
+
+if TYPE_CHECKING:
+  from emdjax.configs import Experiment
+
+# TrainConfig fields that do not change the numbers of a run: a run may resume with
+# other values (e.g. a larger num_steps to train on).
+RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_call")
+
+
+class TrainState(NamedTuple):
+  """What a training step changes: a pytree (donated to the jitted steps)."""
+
+  step: jax.Array  # int32 scalar, steps done
+  params: emd.Params
+  opt_state: Any  # optax.inject_hyperparams state; learning rate inside
+
+
+class TrainingDiverged(FloatingPointError):
+  """A loss became non-finite; the run stopped, its last good checkpoint kept."""
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+  """The update rule of ``config`` with the learning rate in its state.
+
+  ``"manhattan"``: the paper's sign merge (``emdjax.optim.manhattan.manhattan``);
+  ``"sgd"``: plain SGD on the masked sum of the losses (C7). ``update`` takes the
+  tuple of per-loss gradients of ``losses.loss_grads``.
+  """
+  masks = losses_lib.masks(losses_lib.loss_names(config))
+  factory = manhattan.manhattan if config.optimizer == "manhattan" else manhattan.summed_sgd
+  return optax.inject_hyperparams(factory, static_args="masks")(
+      learning_rate=config.learning_rate, masks=masks)
+
+
+def init_state(model_config: ModelConfig, train_config: TrainConfig) -> TrainState:
+  """Step 0: parameters from the seed's "init" stream, fresh optimizer state."""
+  params = emd.init(rng.stream(train_config.seed, "init"), model_config)
+  return TrainState(jnp.zeros((), jnp.int32), params,
+                    make_optimizer(train_config).init(params))
+
+
+def learning_rate(state: TrainState) -> float:
+  """The current learning rate."""
+  return float(state.opt_state.hyperparams["learning_rate"])
+
+
+def set_learning_rate(state: TrainState, value: float) -> TrainState:
+  """``state`` with another learning rate (same dtype: no recompilation)."""
+  old = state.opt_state.hyperparams["learning_rate"]
+  hyper = {**state.opt_state.hyperparams, "learning_rate": jnp.asarray(value, old.dtype)}
+  return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper))
+
+
+def _step_fn(model_config: ModelConfig, train_config: TrainConfig):
+  names = losses_lib.loss_names(train_config)
+  tx = make_optimizer(train_config)
+
+  def step(state: TrainState, batch: Any) -> tuple[TrainState, dict[str, jax.Array]]:
+    losses, grads = losses_lib.loss_grads(state.params, batch, model_config, names)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    return TrainState(state.step + 1, optax.apply_updates(state.params, updates),
+                      opt_state), losses
+
+  return step
+
+
+def make_train_step(model_config: ModelConfig, train_config: TrainConfig) -> Callable:
+  """Jitted ``train_step(state, batch) -> (state, losses)``; ``state`` is donated.
+
+  ``batch``: ``s_before`` [B, X, Y, Z], ``action`` [B, A], ``s_after`` [B, X, Y, Z];
+  ``losses``: batch means ``{"loss_s", "loss_c" | "loss_r"}``.
+  """
+  return jax.jit(_step_fn(model_config, train_config), donate_argnums=0)
+
+
+def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
+                     sample_fn: Callable, num_steps: int) -> Callable:
+  """Jitted ``train_steps(state, data) -> (state, losses)``: ``num_steps`` steps in a
+  ``lax.scan``, batch ``t`` drawn as ``sample_fn(data, step_key(augment, t))``.
+
+  ``data`` is any pytree (e.g. the training split on the device), passed as an
+  argument so it is not baked into the program; ``state`` is donated. ``losses``
+  holds one value per step: ``{"loss_s": [num_steps], ...}``.
+  """
+  step = _step_fn(model_config, train_config)
+  k_augment = rng.stream(train_config.seed, "augment")
+
+  def run(state: TrainState, data: Any):
+    def body(state, _):
+      return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
+
+    return jax.lax.scan(body, state, None, length=num_steps)
+
+  return jax.jit(run, donate_argnums=0)
+
+
+def make_evaluate(model_config: ModelConfig, chunk: int) -> Callable:
+  """Jitted ``evaluate(params, val) -> mean loss_s`` over all examples of ``val``.
+
+  ``val`` holds ``s_before``, ``action``, ``s_after`` with ``N`` examples; they are
+  padded to a multiple of ``chunk`` and evaluated ``chunk`` at a time (padding
+  masked out), so any ``N`` compiles once.
+  """
+
+  def one(params, s_before, action, s_after):
+    return losses_lib.loss_s(params, s_before, action, s_after, model_config)
+
+  batched = jax.vmap(one, in_axes=(None, 0, 0, 0))
+
+  @jax.jit
+  def evaluate(params, s_before, action, s_after):
+    n = s_before.shape[0]
+    padded = -(-n // chunk) * chunk
+    weight = (jnp.arange(padded) < n).astype(jnp.float32).reshape(-1, chunk)
+
+    def pad(x):
+      x = jnp.pad(x, [(0, padded - n)] + [(0, 0)] * (x.ndim - 1))
+      return x.reshape((-1, chunk) + x.shape[1:])
+
+    xs = (pad(s_before), pad(action), pad(s_after), weight)
+    sums = jax.lax.map(lambda a: jnp.sum(batched(params, *a[:3]) * a[3]), xs)
+    return jnp.sum(sums) / n
+
+  return lambda params, val: evaluate(params, jnp.asarray(val.s_before),
+                                      jnp.asarray(val.action), jnp.asarray(val.s_after))
+
+
+def _config_dict(experiment: "Experiment") -> dict[str, Any]:
+  return json.loads(json.dumps(dataclasses.asdict(experiment)))
+
+
+def _check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: str) -> None:
+  """Raises ValueError listing configuration differences that change the numbers."""
+  diffs = []
+  for section in ("model", "train", "voxel"):
+    a, b = stored.get(section, {}), current[section]
+    for key in sorted(set(a) | set(b)):
+      if section == "train" and key in RESUMABLE_FIELDS:
+        continue
+      if a.get(key) != b.get(key):
+        diffs.append(f"{section}.{key}: checkpoint {a.get(key)!r}, now {b.get(key)!r}")
+  if diffs:
+    raise ValueError(f"the checkpoint in {workdir} is of another configuration; use another "
+                     f"workdir or the same configuration. Differences: " + "; ".join(diffs))
+
+
+class _Log:
+  """metrics.jsonl writer and curve plotter."""
+
+  def __init__(self, workdir: str, resume_step: int | None):
+    self.path = os.path.join(workdir, "metrics.jsonl")
+    self.records: list[dict[str, Any]] = []
+    if resume_step is not None and os.path.exists(self.path):
+      with open(self.path) as f:
+        # Lines past the checkpoint belong to the abandoned part of a killed run.
+        self.records = [r for r in map(json.loads, filter(str.strip, f))
+                        if r["step"] <= resume_step]
+    with open(self.path, "w") as f:
+      f.writelines(json.dumps(r) + "\n" for r in self.records)
+
+  def write(self, record: dict[str, Any]) -> None:
+    self.records.append(record)
+    with open(self.path, "a") as f:
+      f.write(json.dumps(record) + "\n")
+
+  def plot(self, path: str) -> None:
+    import matplotlib  # pylint: disable=g-import-not-at-top
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, label in (("loss_s", "train loss_s"), ("loss_c", "train loss_c"),
+                       ("loss_r", "train loss_r"), ("val_loss_s", "validation loss_s")):
+      pts = [(r["step"], r[key]) for r in self.records if key in r]
+      if pts:
+        ax.plot(*zip(*pts), label=label, marker="o" if key == "val_loss_s" else None)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("MSE")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, workdir: str,
+          *, progress: bool = True) -> dict[str, Any]:
+  """Trains ``experiment`` in ``workdir``, resuming from its last checkpoint if any.
+
+  Args:
+    experiment: the configuration (``emdjax.configs.experiment(name)``, possibly
+      ``dataclasses.replace``-d); ``experiment.train`` sets the schedule.
+    sample_fn: ``sample_fn(data, key) -> batch`` with ``s_before`` [B, X, Y, Z],
+      ``action`` [B, A], ``s_after`` [B, X, Y, Z]; jittable (it runs inside the
+      step), e.g. ``lambda split, key: augment.sample_batch(key, split, voxel_cfg,
+      augment_cfg)``.
+    data: the pytree ``sample_fn`` samples from (put on the device once).
+    val: the validation examples, an object with ``s_before`` [N, X, Y, Z],
+      ``action`` [N, A], ``s_after`` [N, X, Y, Z].
+    workdir: run directory (checkpoints, metrics.jsonl, curves.png).
+    progress: show a tqdm progress bar.
+
+  Returns:
+    Summary: ``step``, ``learning_rate``, ``best_val_loss_s``, ``best_step``,
+    ``steps_per_s`` (over the steps of this call, compilation included).
+
+  Raises:
+    ValueError: ``workdir`` holds a checkpoint of another configuration, or a
+      corrupt one.
+    TrainingDiverged: a loss became non-finite (last good checkpoint kept).
+  """
+  import tqdm  # pylint: disable=g-import-not-at-top
+  mc, tc = experiment.model, experiment.train
+  os.makedirs(workdir, exist_ok=True)
+  config = _config_dict(experiment)
+  names = losses_lib.loss_names(tc)
+
+  state = init_state(mc, tc)
+  meta = {"best_val_loss_s": None, "best_step": None, "plateau": 0}
+  resume_step = None
+  if checkpoint.steps(workdir, "last"):
+    stored = checkpoint.load_metadata(workdir, "last")
+    _check_resumable(stored.get("config", {}), config, workdir)
+    abstract = jax.eval_shape(lambda: state)
+    items, stored = checkpoint.restore(
+        workdir, "last", {"params": abstract.params,
+                          "train_state": {"step": abstract.step, "opt_state": abstract.opt_state}})
+    emd.check_params(items["params"], mc)
+    state = TrainState(items["train_state"]["step"], items["params"],
+                       items["train_state"]["opt_state"])
+    resume_step = int(state.step)
+    meta = {k: stored[k] for k in meta}
+    checkpoint.delete_after(workdir, "best", resume_step)
+  log = _Log(workdir, resume_step)
+
+  def metadata(step: int) -> dict[str, Any]:
+    return {"experiment": experiment.name, "config": config, "seed": tc.seed, "step": step,
+            "learning_rate": learning_rate(state), **meta, "versions": checkpoint.versions()}
+
+  def save_last(step: int) -> None:
+    checkpoint.save(workdir, "last", step, {
+        "params": state.params,
+        "train_state": {"step": state.step, "opt_state": state.opt_state}}, metadata(step))
+
+  evaluate = make_evaluate(mc, tc.eval_batch_size)
+  runners: dict[int, Callable] = {}
+  step = int(state.step)
+  start_step, start_time = step, time.perf_counter()
+  sums, count, last_log_time = {}, 0, start_time
+  bar = tqdm.tqdm(total=tc.num_steps, initial=step, unit="step", disable=not progress,
+                  dynamic_ncols=True)
+  try:
+    while step < tc.num_steps:
+      n = min(tc.steps_per_call, tc.num_steps - step,
+              *(every - step % every for every in (tc.log_every, tc.eval_every,
+                                                   tc.checkpoint_every)))
+      if n not in runners:
+        runners[n] = make_train_steps(mc, tc, sample_fn, n)
+      state, step_losses = runners[n](state, data)
+      step_losses = jax.device_get(step_losses)
+      bad = [k for k, x in step_losses.items() if not np.all(np.isfinite(x))]
+      if bad:
+        first = min(int(np.argmax(~np.isfinite(step_losses[k]))) for k in bad)
+        good = checkpoint.steps(workdir, "last")
+        raise TrainingDiverged(
+            f"{'/'.join(bad)} became non-finite at step {step + first + 1}; training stopped. "
+            f"Last good checkpoint: " +
+            (f"step {good[-1]} in {workdir}/checkpoints/last" if good else "none"))
+      step += n
+      bar.update(n)
+      for k, x in step_losses.items():
+        sums[k] = sums.get(k, 0.0) + float(np.sum(x, dtype=np.float64))
+      count += n
+
+      if step % tc.log_every == 0 or step == tc.num_steps:
+        now = time.perf_counter()
+        record = {"step": step, **{k: v / count for k, v in sums.items()},
+                  "learning_rate": learning_rate(state),
+                  "steps_per_s": count / max(now - last_log_time, 1e-9)}
+        log.write(record)
+        bar.set_postfix({k: f"{record[k]:.4g}" for k in sums} | {"lr": f"{record['learning_rate']:.3g}"})
+        sums, count, last_log_time = {}, 0, now
+
+      if step % tc.eval_every == 0:
+        val_loss = float(evaluate(state.params, val))
+        if not math.isfinite(val_loss):
+          raise TrainingDiverged(f"validation loss_s is {val_loss} at step {step}; stopped "
+                                 f"without saving it")
+        improved = meta["best_val_loss_s"] is None or val_loss < meta["best_val_loss_s"]
+        if improved:
+          meta.update(best_val_loss_s=val_loss, best_step=step, plateau=0)
+        else:
+          meta["plateau"] += 1
+          if meta["plateau"] >= tc.patience:
+            state = set_learning_rate(state, learning_rate(state) * tc.lr_decay)
+            meta["plateau"] = 0
+        log.write({"step": step, "val_loss_s": val_loss, "best_val_loss_s":
+                   meta["best_val_loss_s"], "plateau": meta["plateau"],
+                   "learning_rate": learning_rate(state)})
+        bar.set_postfix({"val": f"{val_loss:.4g}", "best": f"{meta['best_val_loss_s']:.4g}",
+                         "lr": f"{learning_rate(state):.3g}"})
+        if improved:
+          checkpoint.save(workdir, "best", step, {"params": state.params}, metadata(step))
+        log.plot(os.path.join(workdir, "curves.png"))
+
+      if step % tc.checkpoint_every == 0 or step == tc.num_steps:
+        save_last(step)
+  finally:
+    bar.close()
+    if log.records:
+      log.plot(os.path.join(workdir, "curves.png"))
+  elapsed = time.perf_counter() - start_time
+  return {"step": step, "learning_rate": learning_rate(state),
+          "best_val_loss_s": meta["best_val_loss_s"], "best_step": meta["best_step"],
+          "steps_per_s": (step - start_step) / max(elapsed, 1e-9), "losses": names}

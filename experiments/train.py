@@ -1,0 +1,97 @@
+r"""Trains one named configuration of the paper (C0-C7, C4-occ) on a generated dataset.
+
+  python experiments/train.py --config=C4 --data=/path/to/dataset --workdir=runs/c4
+
+Paper scale is the default (1,250,000 batches of 16, evaluation every 10,000);
+``--num_steps`` etc. shorten it. Rerunning with the same ``--workdir`` resumes from the
+last checkpoint (exactly as if uninterrupted); a workdir of another configuration is
+refused. Output in the workdir: checkpoints/{last,best}, metrics.jsonl, curves.png.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+
+from absl import app
+from absl import flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+from emdjax import configs  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.data import augment, dataset  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.train import trainer  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+_CONFIG = flags.DEFINE_string("config", "C4", "paper configuration: C0..C7 or C4-occ")
+_DATA = flags.DEFINE_string("data", None, "dataset directory (experiments/generate_data.py)",
+                            required=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "run directory (checkpoints, metrics)",
+                               required=True)
+_NUM_STEPS = flags.DEFINE_integer("num_steps", None, "training batches (paper: 1,250,000)")
+_EVAL_EVERY = flags.DEFINE_integer("eval_every", None, "steps between validations (10,000)")
+_LOG_EVERY = flags.DEFINE_integer("log_every", None, "steps between metric lines")
+_CKPT_EVERY = flags.DEFINE_integer("checkpoint_every", None, "steps between checkpoints")
+_STEPS_PER_CALL = flags.DEFINE_integer("steps_per_call", None, "steps per jitted call")
+_PATIENCE = flags.DEFINE_integer("patience", None, "evaluations without gain before halving")
+_LR = flags.DEFINE_float("learning_rate", None, "initial learning rate (paper: 5e-5)")
+_SEED = flags.DEFINE_integer("seed", None, "the run's one integer seed")
+_BATCH = flags.DEFINE_integer("batch_size", None, "examples per batch (paper: 16)")
+_FEATURES = flags.DEFINE_list("features", None, "encoder feature maps (small test models)")
+_M_LAYERS = flags.DEFINE_integer("m_layers", None, "layers of M (Table 1 count)")
+_VOXEL_SHAPE = flags.DEFINE_list("voxel_shape", None, "voxel grid X,Y,Z (model and data)")
+_PROGRESS = flags.DEFINE_boolean("progress", True, "show a progress bar")
+
+
+def _replace(obj, **changes):
+  return dataclasses.replace(obj, **{k: v for k, v in changes.items() if v is not None})
+
+
+def build_experiment(name: str):
+  """The named experiment with the command-line overrides applied."""
+  e = configs.experiment(name)
+  shape = tuple(int(s) for s in _VOXEL_SHAPE.value) if _VOXEL_SHAPE.value else None
+  model = _replace(e.model, m_layers=_M_LAYERS.value, voxel_shape=shape,
+                   features=tuple(int(f) for f in _FEATURES.value) if _FEATURES.value else None)
+  train = _replace(e.train, num_steps=_NUM_STEPS.value, eval_every=_EVAL_EVERY.value,
+                   log_every=_LOG_EVERY.value, checkpoint_every=_CKPT_EVERY.value,
+                   steps_per_call=_STEPS_PER_CALL.value, patience=_PATIENCE.value,
+                   learning_rate=_LR.value, seed=_SEED.value)
+  return dataclasses.replace(e, model=model, train=train,
+                             voxel=_replace(e.voxel, shape=shape))
+
+
+def main(argv):
+  del argv
+  try:
+    e = build_experiment(_CONFIG.value)
+  except ValueError as err:
+    raise app.UsageError(str(err)) from err
+  augment_config = _replace(data_config.AugmentConfig(), batch_size=_BATCH.value)
+  voxel_config = e.voxel
+  train_split = jax.device_put(dataset.load(_DATA.value, "train"))
+  val_split = jax.device_put(dataset.load(_DATA.value, "validation"))
+  num_val = augment.num_examples(val_split)
+  val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
+
+  def sample_fn(split, key):
+    return augment.sample_batch(key, split, voxel_config, augment_config)
+
+  print(f"training {e.name} ({e.description}) in {_WORKDIR.value}: "
+        f"{e.train.num_steps} steps of {augment_config.batch_size}, {num_val} validation "
+        f"examples, device {jax.devices()[0].platform}", flush=True)
+  try:
+    summary = trainer.train(e, sample_fn, train_split, val, _WORKDIR.value,
+                            progress=_PROGRESS.value)
+  except trainer.TrainingDiverged as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 1
+  print("done: " + ", ".join(f"{k}={v}" for k, v in summary.items()), flush=True)
+  return 0
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,155 @@
+"""Tests of emdjax.train.trainer: learning, resume, plateau halving, bad input."""
+
+import dataclasses
+import json
+import os
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from emdjax import configs
+from emdjax.model import emd
+from emdjax.model.config import ModelConfig
+from emdjax.train import checkpoint, trainer
+
+TINY = ModelConfig(features=(4, 4, 8, 8, 8, 16), voxel_shape=(8, 8, 4), m_layers=3)
+
+
+class Batch(NamedTuple):
+  s_before: jax.Array
+  action: jax.Array
+  s_after: jax.Array
+
+
+def sheet_sample(sheet, key, batch=16):
+  """A 3x3 sheet at a random place, moved by one voxel in x/y (periodic)."""
+  k_pos, k_move = jax.random.split(key)
+  pos = jax.random.randint(k_pos, (batch, 2), 0, 8)
+  move = jax.random.randint(k_move, (batch, 2), -1, 2)
+  roll = jax.vmap(lambda s, d: jnp.roll(s, (d[0], d[1]), axis=(0, 1)), in_axes=(None, 0))
+  before = roll(sheet, pos)
+  after = jax.vmap(lambda s, d: jnp.roll(s, (d[0], d[1]), axis=(0, 1)))(before, move)
+  action = jnp.concatenate([pos / 8.0, pos / 8.0, move.astype(jnp.float32)], axis=1)
+  return Batch(before, action, after)
+
+
+def moved_sheet_sample(sheet, key, batch=16):
+  """The sheet at its place, moved by one voxel: a task a tiny model learns quickly."""
+  move = jax.random.randint(key, (batch, 2), -1, 2)
+  after = jax.vmap(lambda d: jnp.roll(sheet, (d[0], d[1]), axis=(0, 1)))(move)
+  action = jnp.concatenate([jnp.zeros((batch, 4)), move.astype(jnp.float32)], axis=1)
+  return Batch(jnp.broadcast_to(sheet, after.shape), action, after)
+
+
+SHEET = jnp.zeros((8, 8, 4)).at[:3, :3, 0].set(1.0)
+VAL = sheet_sample(SHEET, jax.random.key(123), 40)
+
+
+def _experiment(name="C4", **train):
+  e = configs.experiment(name)
+  base = dict(num_steps=20, eval_every=10, log_every=10, checkpoint_every=10,
+              steps_per_call=10, learning_rate=1e-3, patience=2)
+  return dataclasses.replace(e, model=TINY, train=dataclasses.replace(e.train, **{**base, **train}))
+
+
+def test_tiny_model_learns(tmp_path):
+  e = _experiment(num_steps=200, eval_every=100, log_every=50, checkpoint_every=200,
+                  steps_per_call=50, learning_rate=3e-3)
+  val = moved_sheet_sample(SHEET, jax.random.key(5), 40)
+  start = float(trainer.make_evaluate(TINY, 20)(trainer.init_state(TINY, e.train).params, val))
+  summary = trainer.train(e, moved_sheet_sample, SHEET, val, str(tmp_path), progress=False)
+  assert summary["step"] == 200
+  # Measured: 0.0352 -> 0.0186 (the all-zero output scores 0.0352).
+  assert summary["best_val_loss_s"] < 0.7 * start, (start, summary)
+  records = [json.loads(l) for l in open(tmp_path / "metrics.jsonl")]
+  assert [r["step"] for r in records if "val_loss_s" in r] == [100, 200]
+  assert os.path.getsize(tmp_path / "curves.png") > 1000
+  params, meta = checkpoint.load_params(str(tmp_path))
+  emd.check_params(params, TINY)
+  assert meta["step"] == summary["best_step"] and meta["experiment"] == "C4"
+
+
+@pytest.mark.parametrize("name", ["C4", "C6"])
+def test_resume_equals_uninterrupted(tmp_path, name):
+  full = _experiment(name, num_steps=20)
+  trainer.train(full, sheet_sample, SHEET, VAL, str(tmp_path / "a"), progress=False)
+  half = _experiment(name, num_steps=10)
+  trainer.train(half, sheet_sample, SHEET, VAL, str(tmp_path / "b"), progress=False)
+  # Resumed with another grouping of steps into calls: the numbers must not change.
+  resumed = _experiment(name, num_steps=20, steps_per_call=5)
+  trainer.train(resumed, sheet_sample, SHEET, VAL, str(tmp_path / "b"), progress=False)
+  pa, ma = checkpoint.load_params(str(tmp_path / "a"), "last")
+  pb, mb = checkpoint.load_params(str(tmp_path / "b"), "last")
+  jax.tree.map(np.testing.assert_array_equal, pa, pb)
+  for key in ("step", "learning_rate", "plateau", "best_val_loss_s", "best_step"):
+    assert ma[key] == mb[key], key
+  strip = lambda p: [{k: v for k, v in json.loads(l).items() if k != "steps_per_s"}
+                     for l in open(p / "metrics.jsonl")]
+  assert strip(tmp_path / "a") == strip(tmp_path / "b")
+
+
+def test_plateau_halves_learning_rate(tmp_path):
+  # A validation set the model cannot fit keeps val loss from improving... not
+  # reliably; instead a huge learning rate makes every evaluation worse than the first.
+  e = _experiment("C5", num_steps=40, eval_every=5, log_every=5, checkpoint_every=40,
+                  steps_per_call=5, learning_rate=0.3, patience=2)
+  trainer.train(e, sheet_sample, SHEET, VAL, str(tmp_path), progress=False)
+  evals = [json.loads(l) for l in open(tmp_path / "metrics.jsonl")]
+  evals = [r for r in evals if "val_loss_s" in r]
+  lrs = [r["learning_rate"] for r in evals]
+  # Whenever two evaluations in a row fail to improve, the rate halves.
+  streak, lr = 0, 0.3
+  for r in evals:
+    if r["val_loss_s"] == r["best_val_loss_s"]:
+      streak = 0
+    else:
+      streak += 1
+      if streak == 2:
+        lr, streak = lr / 2, 0
+    np.testing.assert_allclose(r["learning_rate"], lr, rtol=1e-6)
+  assert min(lrs) < 0.3
+
+
+def test_other_configuration_in_workdir_is_an_error(tmp_path):
+  trainer.train(_experiment(num_steps=10), sheet_sample, SHEET, VAL, str(tmp_path),
+                progress=False)
+  other = dataclasses.replace(_experiment(num_steps=20),
+                              model=dataclasses.replace(TINY, m_layers=4))
+  with pytest.raises(ValueError, match="model.m_layers"):
+    trainer.train(other, sheet_sample, SHEET, VAL, str(tmp_path), progress=False)
+  with pytest.raises(ValueError, match="train.losses"):
+    trainer.train(_experiment("C5", num_steps=20), sheet_sample, SHEET, VAL, str(tmp_path),
+                  progress=False)
+
+
+def test_nan_stops_cleanly_keeping_last_checkpoint(tmp_path):
+  trainer.train(_experiment(num_steps=10), sheet_sample, SHEET, VAL, str(tmp_path),
+                progress=False)
+  with pytest.raises(trainer.TrainingDiverged, match="non-finite at step 11"):
+    trainer.train(_experiment(num_steps=20), sheet_sample, SHEET * jnp.nan, VAL,
+                  str(tmp_path), progress=False)
+  assert checkpoint.steps(str(tmp_path), "last") == [10]
+
+
+def test_train_step_jit_compiles_once_and_lr_change_does_not_retrace():
+  e = _experiment()
+  step = trainer.make_train_step(TINY, e.train)
+  state = trainer.init_state(TINY, e.train)
+  state, losses = step(state, sheet_sample(SHEET, jax.random.key(0)))
+  state = trainer.set_learning_rate(state, 5e-4)
+  state, losses = step(state, sheet_sample(SHEET, jax.random.key(1)))
+  assert step._cache_size() == 1
+  assert int(state.step) == 2 and trainer.learning_rate(state) == pytest.approx(5e-4)
+  assert set(losses) == {"loss_s", "loss_c"}
+
+
+def test_sgd_optimizer_for_c7():
+  e = _experiment("C7")
+  state = trainer.init_state(TINY, e.train)
+  assert trainer.learning_rate(state) == pytest.approx(1e-3)
+  step = trainer.make_train_step(TINY, e.train)
+  new, _ = step(state, sheet_sample(SHEET, jax.random.key(0)))
+  assert int(new.step) == 1
