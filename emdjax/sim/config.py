@@ -15,7 +15,7 @@ class SimConfig:
   ours (MuJoCo differs from Blender) and were tuned by measurement: see BUILD_NOTES.md.
   """
 
-  grid: int = 41  # vertices per side (the paper's mesh has 81)
+  grid: int = 21  # vertices per side (the paper's mesh has 81); chosen by measurement, sim_notes.md
   size: float = 1.4  # cloth side length, metres
   rest_height: float = 0.03  # z of the flat cloth
   # Motion schedule (paper, Data Generation).
@@ -35,17 +35,30 @@ class SimConfig:
   friction: float = 1.0
   solver_iterations: int = 20
   ls_iterations: int = 10
+  tolerance: float = 1e-8  # solver tolerance (MuJoCo default)
+  solver: str = "CG"  # MuJoCo Warp supports CG and Newton for flex
+  integrator: str = "discrete"  # MuJoCo 4.0 rejects flex elasticity under implicit*
+  elastic2d: str = "both"  # "none", "bend", "stretch" or "both"
+  edge_equality: bool = False  # edge-length equality constraints
+  margin: float = 0.0  # contact margin, metres
+  contact_timeconst: float = 0.02  # contact solref time constant, seconds
   selfcollide: bool = True
   # Divergence checks.
   max_abs_coord: float = 10.0  # metres; beyond this a state counts as diverged
-  rest_speed: float = 0.05  # m/s; max vertex speed allowed after settling
+  rest_speed: float = 0.5  # m/s; max vertex speed allowed after settling (sim_notes.md)
 
   def __post_init__(self):
     v.integer_at_least(self, "grid", 3)
     v.positive(self, "size", "frame_dt", "lift_height", "speed", "pick_radius",
                "timestep", "mass", "young", "thickness", "radius", "max_abs_coord",
                "rest_speed")
-    v.non_negative(self, "rest_height", "damping", "friction", "poisson")
+    v.non_negative(self, "rest_height", "damping", "friction", "poisson", "margin")
+    v.positive(self, "tolerance", "contact_timeconst")
+    v.one_of(self, "solver", ("CG", "Newton"))
+    v.one_of(self, "integrator", ("discrete", "Euler", "RK4"))
+    v.one_of(self, "elastic2d", ("none", "bend", "stretch", "both"))
+    v.one_of(self, "edge_equality", (True, False))
+    v.one_of(self, "selfcollide", (True, False))
     v.integer_at_least(self, "settle_frames", 0)
     v.integer_at_least(self, "solver_iterations", 1)
     v.integer_at_least(self, "ls_iterations", 1)
@@ -78,6 +91,8 @@ class GenerateConfig:
   grasp_mode: str = "any"  # "any" cloth vertex, or "outline": within outline_width of the outline
   outline_width: float = 0.05
   seed: int = 0
+  chunk_size: int = 50  # sequences per resumable chunk (and per random stream)
+  max_attempts: int = 20  # draws per sequence before a diverging config is an error
 
   def __post_init__(self):
     for f in ("num_train", "num_test", "num_val"):
@@ -90,6 +105,8 @@ class GenerateConfig:
     v.positive(self, "max_displacement", "outline_width")
     v.one_of(self, "grasp_mode", ("any", "outline"))
     v.integer_at_least(self, "seed", 0)
+    v.integer_at_least(self, "chunk_size", 1)
+    v.integer_at_least(self, "max_attempts", 1)
 
   @property
   def num_sequences(self) -> int:

@@ -1,0 +1,381 @@
+"""Batched cloth manipulation behind one interface, on two backends.
+
+``make_simulator(config, "cpu")`` steps C MuJoCo (``mujoco.batch.Batch``: one
+``mj_step`` per world per call, on a thread pool); ``make_simulator(config, "mjx")``
+steps MJX ``impl="warp"`` (MuJoCo Warp) over a ``jax.vmap`` of worlds, on the GPU or
+on Warp's CPU device. Both run the schedule of ``emdjax.sim.manipulation``:
+
+* Pinning: the pinned vertices' ``qpos`` are overwritten with ``start + offset(t)``
+  and their ``qvel`` with the finite-difference velocity to the next step's offset
+  before every physics step, per world (MuJoCo equalities are fixed at compile time
+  and cannot grasp arbitrary vertices).
+* Each world runs exactly ``num_move_steps + num_settle_steps`` steps whatever the
+  other worlds of its batch do (a finished world is frozen), so results do not depend
+  on the batch a manipulation landed in.
+* A manipulation that grasps nothing returns its input unchanged.
+
+Start states have zero velocity. Results are world-frame settled positions; the
+network-frame step (shift by the displacement) is ``make_step_fn``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable, NamedTuple, Protocol
+
+import mujoco
+import mujoco.batch  # noqa: F401  (registers mujoco.batch)
+import numpy as np
+
+from emdjax.sim import cloth
+from emdjax.sim import manipulation as manip
+from emdjax.sim.config import SimConfig
+
+BACKENDS = ("cpu", "mjx")
+
+
+class SimResult(NamedTuple):
+  """Outcome of one batch of manipulations.
+
+  vertices: [B, V, 3] float64 metres, settled positions, world frame of the input.
+  grasped: [B] bool, some vertex was pinned.
+  diverged: [B] bool, non-finite, outside ``max_abs_coord``, not at rest
+    (``max_speed > rest_speed``) after settling, or a MuJoCo error / buffer overflow.
+  max_speed: [B] float64 m/s, fastest vertex at the end.
+  world_steps: [B] int64, physics steps simulated for each world.
+  overflow: [B] bool, an MJX contact/constraint buffer overflowed (always False on
+    the CPU backend, whose buffers grow).
+  """
+
+  vertices: np.ndarray
+  grasped: np.ndarray
+  diverged: np.ndarray
+  max_speed: np.ndarray
+  world_steps: np.ndarray
+  overflow: np.ndarray
+
+
+class Simulator(Protocol):
+  """What both backends provide."""
+
+  config: SimConfig
+  backend: str
+
+  def simulate(self, vertices, actions) -> SimResult:
+    """Runs ``actions [B, 6]`` from ``vertices [B, V, 3]`` (at rest)."""
+
+
+class _Plan(NamedTuple):
+  """Per-world schedule derived from inputs (host side)."""
+
+  vertices: np.ndarray  # [B, V, 3] float64
+  actions: np.ndarray  # [B, 6]
+  pinned: np.ndarray  # [B, V] bool
+  grasped: np.ndarray  # [B] bool
+  move_steps: np.ndarray  # [B] int64
+  total_steps: np.ndarray  # [B] int64, 0 when nothing is grasped
+
+
+def _plan(config: SimConfig, vertices, actions) -> _Plan:
+  x = manip.check_vertices(vertices, config.num_vertices)
+  a = manip.check_actions(actions, batch=x.shape[0])
+  pinned = manip.grasp_mask(x, a, config.pick_radius)
+  grasped = pinned.any(axis=1)
+  move = manip.num_move_steps(np.linalg.norm(a[:, 4:6], axis=1), config)
+  total = np.where(grasped, move + manip.num_settle_steps(config), 0)
+  return _Plan(x, a, pinned, grasped, move, total)
+
+
+def _checks(config: SimConfig, plan: _Plan, vertices: np.ndarray, speeds: np.ndarray,
+            failed: np.ndarray, overflow: np.ndarray, world_steps: np.ndarray) -> SimResult:
+  """Puts back ungrasped inputs and flags divergence."""
+  vertices = np.where(plan.grasped[:, None, None], vertices, plan.vertices)
+  speeds = np.where(plan.grasped, speeds, 0.0)
+  finite = np.all(np.isfinite(vertices), axis=(1, 2)) & np.isfinite(speeds)
+  inside = np.all(np.abs(np.nan_to_num(vertices, nan=np.inf)) <= config.max_abs_coord,
+                  axis=(1, 2))
+  at_rest = np.nan_to_num(speeds, nan=np.inf) <= config.rest_speed
+  diverged = ~(finite & inside & at_rest) | failed | overflow
+  return SimResult(vertices, plan.grasped, diverged, speeds, world_steps, overflow)
+
+
+class CpuSimulator:
+  """C MuJoCo, worlds stepped on ``nthread`` threads by ``mujoco.batch.Batch``."""
+
+  backend = "cpu"
+
+  def __init__(self, config: SimConfig, batch_size: int | None = None, nthread: int = 0):
+    if nthread < 0:
+      raise ValueError(f"nthread must be >= 0 (0: all CPUs), got {nthread}")
+    self.config = config
+    self.batch_size = batch_size
+    self.nthread = nthread or (os.cpu_count() or 1)
+    self.model = cloth.build_model(config)
+    self.rest = cloth.vertex_rest_positions(self.model, config)
+
+  def simulate(self, vertices, actions) -> SimResult:
+    """See ``Simulator.simulate``; any batch size (``batch_size`` is a hint only)."""
+    c = self.config
+    plan = _plan(c, vertices, actions)
+    b, v = plan.pinned.shape
+    out = plan.vertices.copy()
+    speeds = np.zeros(b)
+    failed = np.zeros(b, bool)
+    steps_done = np.zeros(b, np.int64)
+    todo = np.nonzero(plan.grasped)[0]
+    if todo.size:
+      batch = mujoco.batch.Batch(self.model, nsim=todo.size,
+                                 nthread=min(self.nthread, todo.size))
+      batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE.value)
+      qpos, qvel = batch.bind("qpos"), batch.bind("qvel")
+      start = plan.vertices[todo] - self.rest  # [n, V, 3] qpos of the start state
+      qpos[:] = start.reshape(todo.size, -1)
+      qvel[:] = 0.0
+      pinned = plan.pinned[todo]
+      move = plan.move_steps[todo]
+      total = plan.total_steps[todo]
+      disp = plan.actions[todo, 4:6]
+      alive = np.ones(todo.size, bool)
+      for k in range(int(total.max())):
+        moving = np.nonzero((k < move) & alive)[0]
+        if moving.size:
+          offset, vel = manip.pin_targets(k, disp[moving], c)
+          q = qpos[moving].reshape(moving.size, v, 3)
+          w = qvel[moving].reshape(moving.size, v, 3)
+          m = pinned[moving]
+          q = np.where(m[..., None], start[moving] + offset[:, None], q)
+          w = np.where(m[..., None], np.broadcast_to(vel[:, None], w.shape), w)
+          qpos[moving] = q.reshape(moving.size, -1)
+          qvel[moving] = w.reshape(moving.size, -1)
+        active = np.nonzero((k < total) & alive)[0]
+        try:
+          batch.step(ids=active)
+        except mujoco.batch.SimulationError as e:
+          alive[e.ids] = False
+        steps_done[todo[active]] += 1
+      failed[todo] = ~alive
+      out[todo] = np.asarray(qpos).reshape(todo.size, v, 3) + self.rest
+      speeds[todo] = np.linalg.norm(np.asarray(qvel).reshape(todo.size, v, 3), axis=-1).max(1)
+    return _checks(c, plan, out, speeds, failed, np.zeros(b, bool), steps_done)
+
+
+# Overflow bits of MuJoCo Warp's Data.overflow that mean a result is corrupt (buffer
+# overflows); the solver's iteration-limit bits (1 << 9, 1 << 10) are not errors.
+_BUFFER_OVERFLOW_BITS = (1 << 9) - 1
+
+
+class MjxSimulator:
+  """MJX ``impl="warp"``: ``batch_size`` worlds per compiled call.
+
+  One program is compiled per simulator (the step index is traced, so manipulations
+  of any length reuse it); ``simulate`` runs ``chunk_steps`` physics steps per call
+  of it until the longest manipulation of the batch is done, so a batch of
+  manipulations of similar duration (``generate`` groups them) wastes little.
+  The ``mjx.Model`` is an argument of the jitted function, never a closure constant
+  (closing over it baked gigabytes of constants into the program).
+
+  Contact buffers: ``naconmax`` counts contacts over all worlds and ``njmax``
+  constraint rows per world; overflow corrupts the step, so every batch checks
+  ``Data.overflow`` and flags the affected worlds (``SimResult.overflow``) and, with
+  ``raise_on_overflow``, raises. Measured need on a 41 x 41 cloth: about 1.7 V
+  contacts and 6.5 V rows per world (V vertices); defaults 2.5 V and 8 V.
+  """
+
+  backend = "mjx"
+
+  def __init__(self, config: SimConfig, batch_size: int | None = None,
+               naconmax_per_world: int | None = None, njmax: int | None = None,
+               chunk_steps: int | None = None, raise_on_overflow: bool = True,
+               compiler_options: dict | None = None):
+    import jax  # pylint: disable=g-import-not-at-top
+    from mujoco import mjx  # pylint: disable=g-import-not-at-top
+
+    if not isinstance(batch_size, int) or batch_size < 1:
+      raise ValueError(f"the mjx backend needs batch_size >= 1, got {batch_size!r}")
+    v = config.num_vertices
+    self.config = config
+    self.batch_size = batch_size
+    self.naconmax_per_world = naconmax_per_world or int(2.5 * v)
+    self.njmax = njmax or 8 * v
+    steps_per_frame = int(np.ceil(config.frame_dt / config.timestep - 1e-9))
+    self.chunk_steps = chunk_steps or steps_per_frame
+    for name, value in (("naconmax_per_world", self.naconmax_per_world),
+                        ("njmax", self.njmax), ("chunk_steps", self.chunk_steps)):
+      if not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    self.raise_on_overflow = raise_on_overflow
+    self.model = cloth.build_model(config)
+    # MuJoCo Warp refuses the flag (it never auto-resets a world anyway).
+    self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+    self.rest = cloth.vertex_rest_positions(self.model, config)
+    mx = mjx.put_model(self.model, impl="warp")
+    # Keep the buffer-overflow warnings, silence the solver's iteration-limit ones
+    # (they are expected with a small fixed iteration budget).
+    impl = mx.opt._impl  # pylint: disable=protected-access
+    opt = mx.opt.replace(_impl=impl.replace(
+        warn_overflow=int(impl.warn_overflow) & _BUFFER_OVERFLOW_BITS))
+    # Commit every argument to one device: a mix of committed and uncommitted
+    # arguments across calls compiles the program twice (measured).
+    self.device = jax.devices()[0]
+    self.mjx_model = jax.device_put(mx.replace(opt=opt), self.device)
+    naconmax = self.naconmax_per_world * batch_size
+    mj_model = self.model
+
+    def init(qpos):
+      d = mjx.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=self.njmax)
+      return d.replace(qpos=qpos, qvel=qpos * 0)
+
+    opts = {} if compiler_options is None else {"compiler_options": compiler_options}
+    self._init = jax.jit(jax.vmap(init), **opts)
+    self._advance = jax.jit(self._advance_impl, donate_argnums=(1,), **opts)
+    self.compiled = False
+
+  def _advance_impl(self, mjx_model, carry, k0, schedule):
+    """``chunk_steps`` steps of every world; frozen once ``k >= total``."""
+    import jax  # pylint: disable=g-import-not-at-top
+    import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+    from mujoco import mjx  # pylint: disable=g-import-not-at-top
+
+    start, pinned, disp, move, total = schedule
+    v = self.config.num_vertices
+    step = jax.vmap(mjx.step, in_axes=(None, 0))
+
+    def body(carry, j):
+      d, overflow = carry
+      k = k0 + j
+      offset, vel = manip.pin_targets(k.astype(start.dtype), disp, self.config, xp=jnp)
+      moving = pinned & (k < move)[:, None]
+      qpos = jnp.where(moving, start + jnp.tile(offset, (1, v)), d.qpos)
+      qvel = jnp.where(moving, jnp.tile(vel, (1, v)), d.qvel)
+      new = step(mjx_model, d.replace(qpos=qpos, qvel=qvel))
+      active = (k < total)[:, None]
+      new = new.replace(qpos=jnp.where(active, new.qpos, d.qpos),
+                        qvel=jnp.where(active, new.qvel, d.qvel))
+      bits = jnp.reshape(new._impl.overflow,  # pylint: disable=protected-access
+                         (new.qpos.shape[0], -1))[:, 0].astype(jnp.int32)
+      overflow = overflow | jnp.where(active[:, 0], bits & _BUFFER_OVERFLOW_BITS, 0)
+      return (new, overflow), None
+
+    carry, _ = jax.lax.scan(body, carry, jnp.arange(self.chunk_steps))
+    return carry
+
+  def simulate(self, vertices, actions) -> SimResult:
+    """See ``Simulator.simulate``; inputs of at most ``batch_size`` worlds."""
+    import jax  # pylint: disable=g-import-not-at-top
+    import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+
+    c = self.config
+    plan = _plan(c, vertices, actions)
+    b, v = plan.pinned.shape
+    n = self.batch_size
+    if b > n:
+      raise ValueError(f"got {b} worlds, more than this simulator's batch_size {n}")
+    pad = n - b
+    start = np.zeros((n, v, 3))
+    start[:b] = plan.vertices - self.rest
+    pinned = np.zeros((n, v), bool)
+    pinned[:b] = plan.pinned
+    disp = np.zeros((n, 2))
+    disp[:b] = plan.actions[:, 4:6]
+    move = np.concatenate([plan.move_steps, np.zeros(pad, np.int64)])
+    total = np.concatenate([plan.total_steps, np.zeros(pad, np.int64)])
+    f = jnp.float32
+    schedule = (jnp.asarray(start.reshape(n, -1), f),
+                jnp.asarray(np.repeat(pinned, 3, axis=1)),
+                jnp.asarray(disp, f), jnp.asarray(move, jnp.int32),
+                jnp.asarray(total, jnp.int32))
+    schedule = jax.device_put(schedule, self.device)
+    carry = jax.device_put((self._init(schedule[0]), jnp.zeros(n, jnp.int32)), self.device)
+    for k0 in range(0, int(total.max(initial=0)), self.chunk_steps):
+      k0 = jax.device_put(np.int32(k0), self.device)
+      carry = self._advance(self.mjx_model, carry, k0, schedule)
+      self.compiled = True
+    # Fetch only what is needed: the whole Data holds large constraint buffers.
+    qpos, qvel, bits = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1]))
+    qpos = np.asarray(qpos, np.float64)[:b].reshape(b, v, 3)
+    qvel = np.asarray(qvel, np.float64)[:b].reshape(b, v, 3)
+    bits = np.asarray(bits)[:b]
+    overflow = bits != 0
+    if overflow.any() and self.raise_on_overflow:
+      raise RuntimeError(
+          f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits))}) in "
+          f"worlds {np.nonzero(overflow)[0][:10]}; raise naconmax_per_world "
+          f"({self.naconmax_per_world}) or njmax ({self.njmax})")
+    speeds = np.linalg.norm(qvel, axis=-1).max(axis=1)
+    steps = plan.total_steps.copy()
+    return _checks(c, plan, qpos + self.rest, speeds, np.zeros(b, bool), overflow, steps)
+
+
+def make_simulator(config: SimConfig, backend: str = "cpu", batch_size: int | None = None,
+                   **backend_options: Any) -> Simulator:
+  """A batched cloth simulator.
+
+  Args:
+    config: the cloth and motion parameters.
+    backend: ``"cpu"`` (C MuJoCo on threads; option ``nthread``, 0 = all CPUs) or
+      ``"mjx"`` (MJX warp; options ``naconmax_per_world``, ``njmax``, ``chunk_steps``,
+      ``raise_on_overflow``, ``compiler_options``; see ``MjxSimulator``).
+    batch_size: worlds per call; required for ``"mjx"`` (one compiled program per
+      batch size; shorter inputs are padded with no-grasp worlds).
+    **backend_options: passed to the backend.
+
+  Returns:
+    An object with ``simulate(vertices [B, V, 3], actions [B, 6]) -> SimResult``.
+  """
+  if backend == "cpu":
+    return CpuSimulator(config, batch_size=batch_size, **backend_options)
+  if backend == "mjx":
+    return MjxSimulator(config, batch_size=batch_size, **backend_options)
+  raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+
+
+def shift_to_next_frame(settled: np.ndarray, actions: np.ndarray,
+                        grasped: np.ndarray) -> np.ndarray:
+  """Network frame of the next state: ``settled - (dx, dy, 0)`` when grasped.
+
+  Args:
+    settled: [B, V, 3] world-frame (current frame) settled positions.
+    actions: [B, 6].
+    grasped: [B] bool.
+
+  Returns:
+    [B, V, 3] positions in the frame of the next state.
+  """
+  shift = np.zeros((len(actions), 1, 3))
+  shift[:, 0, :2] = np.where(grasped[:, None], actions[:, 4:6], 0.0)
+  return settled - shift
+
+
+def make_batch_step_fn(simulator: Simulator) -> Callable[[Any, Any], np.ndarray]:
+  """``step(vertices [B, V, 3], actions [B, 6]) -> next [B, V, 3]`` (network frames).
+
+  Raises RuntimeError naming the worlds whose simulation diverged.
+  """
+
+  def step(vertices, actions) -> np.ndarray:
+    a = manip.check_actions(actions)
+    result = simulator.simulate(np.asarray(vertices, np.float64), a)
+    if result.diverged.any():
+      raise RuntimeError(f"simulation diverged in worlds {np.nonzero(result.diverged)[0]}")
+    return shift_to_next_frame(result.vertices, a, result.grasped).astype(np.float32)
+
+  return step
+
+
+def make_step_fn(simulator: Simulator) -> Callable[[Any, Any], np.ndarray]:
+  """``step(vertices [V, 3], action [6]) -> next_vertices [V, 3]`` float32 (network frame).
+
+  For closed-loop execution: the next state is shifted by the displacement when
+  something was grasped (``shift_to_next_frame``). Accepts NumPy or JAX arrays.
+  """
+  batch_step = make_batch_step_fn(simulator)
+
+  def step(vertices, action) -> np.ndarray:
+    x = np.asarray(vertices, np.float64)
+    a = np.asarray(action, np.float64)
+    if x.ndim != 2 or a.shape != (manip.ACTION_SIZE,):
+      raise ValueError(f"step takes vertices [V, 3] and action [6], got {x.shape} and "
+                       f"{a.shape}")
+    return batch_step(x[None], a[None])[0]
+
+  return step

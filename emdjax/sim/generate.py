@@ -1,0 +1,306 @@
+"""Random manipulation sequences from the flat cloth, written as a resumable dataset.
+
+Paper, Data Generation: every sequence starts flat; each of its ``length``
+manipulations is one-handed or two-handed with probability ``1 - two_hand_prob`` /
+``two_hand_prob``, grasps at random vertices of the current state (``grasp_mode``
+"any": any vertex; "outline": vertices within ``outline_width`` of the outline of the
+cloth's xy silhouette), and moves by a displacement uniform in
+``[-max_displacement, max_displacement]^2``. After each manipulation the frame shifts
+by its displacement (``backends.shift_to_next_frame``), and the dataset stores what
+the network sees.
+
+Randomness: sequence ``i`` of chunk ``c`` takes its first draw from
+``rng.numpy_rng(seed, "data", c)`` (one generator per chunk, consumed in a fixed
+order), and its ``a``-th redraw after a divergence from
+``rng.numpy_rng(seed, "data", c, i, a)``. Grasp vertices are drawn as uniform
+numbers mapped onto the candidate vertices of the state, so all numbers are drawn up
+front and a resumed run draws exactly what an uninterrupted run draws.
+
+GPU batching: within a batch every world steps until the longest manipulation is
+done, so each manipulation round of a pool of sequences is sorted by duration (frames)
+before it is cut into batches (state order between steps is free).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import platform
+import time
+from typing import Any
+
+import numpy as np
+
+from emdjax import rng
+from emdjax.data import dataset
+from emdjax.sim import backends
+from emdjax.sim import cloth
+from emdjax.sim import manipulation as manip
+from emdjax.sim.config import GenerateConfig, SimConfig
+
+
+class _Draws:
+  """The random numbers of a set of sequences: ``[n, L]`` each."""
+
+  def __init__(self, gen: np.random.Generator, n: int, config: GenerateConfig):
+    l = config.length
+    self.two_hand = gen.random((n, l)) < config.two_hand_prob
+    self.pick = gen.random((n, l, 2))
+    d = config.max_displacement
+    self.displacement = gen.uniform(-d, d, size=(n, l, 2))
+
+  def replace_row(self, i: int, other: "_Draws") -> None:
+    self.two_hand[i], self.pick[i], self.displacement[i] = (
+        other.two_hand[0], other.pick[0], other.displacement[0])
+
+
+def outline_mask(vertices: np.ndarray, grid: int, width: float) -> np.ndarray:
+  """Vertices within ``width`` (xy) of the outline of the cloth's silhouette.
+
+  The silhouette is rasterised from the mesh (each quad sampled densely) at a cell
+  of ``width / 2``; a vertex is on the outline when some empty cell lies within
+  ``width`` of its cell.
+
+  Args:
+    vertices: [V, 3] metres.
+    grid: vertices per side.
+    width: metres.
+
+  Returns:
+    [V] bool (never all False: the extreme vertices are always on the outline).
+  """
+  x = vertices.reshape(grid, grid, 3)[..., :2]
+  cell = width / 2
+  # Sample each quad densely enough (<= cell / 2 apart) to leave no holes.
+  edge = max(np.linalg.norm(np.diff(x, axis=0), axis=-1).max(),
+             np.linalg.norm(np.diff(x, axis=1), axis=-1).max())
+  t = np.linspace(0.0, 1.0, max(2, int(np.ceil(2 * edge / cell))), endpoint=False)
+  pts = [x.reshape(-1, 2)]
+  for a in t:
+    for b in t:
+      pts.append(((1 - a) * (1 - b) * x[:-1, :-1] + a * (1 - b) * x[1:, :-1] +
+                  (1 - a) * b * x[:-1, 1:] + a * b * x[1:, 1:]).reshape(-1, 2))
+  pts = np.concatenate(pts)
+  r = 2  # cells within width
+  lo = pts.min(axis=0) - (r + 1) * cell
+  idx = np.floor((pts - lo) / cell).astype(np.int64)
+  shape = idx.max(axis=0) + r + 2
+  occupied = np.zeros(shape, bool)
+  occupied[idx[:, 0], idx[:, 1]] = True
+  # Box filter of the empty mask (integral image): any empty cell within r cells.
+  empty = np.pad((~occupied).astype(np.int64), ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+  vi = np.floor((vertices[:, :2] - lo) / cell).astype(np.int64)
+  i0, i1 = vi[:, 0] - r, vi[:, 0] + r + 1
+  j0, j1 = vi[:, 1] - r, vi[:, 1] + r + 1
+  count = empty[i1, j1] - empty[i0, j1] - empty[i1, j0] + empty[i0, j0]
+  return count > 0
+
+
+def _actions(states: np.ndarray, draws: _Draws, rows: np.ndarray, step: int,
+             sim_config: SimConfig, gen_config: GenerateConfig):
+  """Actions ``[n, 6]`` and hands ``[n]`` of ``step`` for sequences ``rows``."""
+  n = len(rows)
+  acts = np.zeros((n, 6))
+  for k, (row, x) in enumerate(zip(rows, states)):
+    if gen_config.grasp_mode == "outline":
+      candidates = np.nonzero(outline_mask(x, sim_config.grid, gen_config.outline_width))[0]
+    else:
+      candidates = np.arange(len(x))
+    pick = np.minimum((draws.pick[row, step] * len(candidates)).astype(np.int64),
+                      len(candidates) - 1)
+    g1 = x[candidates[pick[0]], :2]
+    g2 = x[candidates[pick[1]], :2] if draws.two_hand[row, step] else g1
+    acts[k] = [*g1, *g2, *draws.displacement[row, step]]
+  hands = np.where(draws.two_hand[rows, step], 2, 1).astype(np.int32)
+  return acts, hands
+
+
+def simulate_grouped(simulator: backends.Simulator, vertices: np.ndarray,
+                     actions: np.ndarray, batch_size: int) -> backends.SimResult:
+  """``simulator.simulate`` over any number of worlds, batched by duration.
+
+  Worlds are sorted by their manipulation's length in frames (stable), cut into
+  batches of ``batch_size``, and the results put back in input order.
+  """
+  n = len(actions)
+  frames = manip.num_frames(np.linalg.norm(actions[:, 4:6], axis=1), simulator.config)
+  order = np.argsort(frames, kind="stable")
+  parts = []
+  for s in range(0, n, batch_size):
+    sel = order[s:s + batch_size]
+    parts.append((sel, simulator.simulate(vertices[sel], actions[sel])))
+  fields = {}
+  for name in backends.SimResult._fields:
+    first = np.asarray(getattr(parts[0][1], name))
+    out = np.empty((n, *first.shape[1:]), first.dtype)
+    for sel, res in parts:
+      out[sel] = getattr(res, name)
+    fields[name] = out
+  return backends.SimResult(**fields)
+
+
+def _versions() -> dict:
+  out = {"python": platform.python_version()}
+  for pkg in ("numpy", "mujoco", "mujoco-mjx", "warp-lang", "jax", "emdjax"):
+    try:
+      out[pkg] = importlib.metadata.version(pkg)
+    except importlib.metadata.PackageNotFoundError:
+      out[pkg] = None
+  return out
+
+
+class StopGeneration(RuntimeError):
+  """Raised by the ``stop_after_chunks`` test hook (simulates a kill)."""
+
+
+def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
+             backend: str = "cpu", batch_size: int | None = None, progress: bool = True,
+             pool_chunks: int | None = None, backend_options: dict | None = None,
+             stop_after_chunks: int | None = None) -> dict[str, Any]:
+  """Generates (or finishes) the dataset at ``path``.
+
+  Args:
+    path: output directory (created; an interrupted run there is resumed).
+    sim_config: cloth and motion parameters.
+    gen_config: sequence parameters, seed, chunking.
+    backend: "cpu" or "mjx" (see ``backends.make_simulator``).
+    batch_size: worlds per simulator call (default: ``chunk_size`` on the CPU; the
+      compiled batch on MJX, e.g. 512 on an H100).
+    progress: show a tqdm bar (rate, ETA).
+    pool_chunks: chunks simulated together, so duration sorting has a large pool;
+      written in order after the pool is done (default: cpu, enough for 4 batches;
+      mjx, all chunks).
+    backend_options: passed to the backend.
+    stop_after_chunks: test hook, raises ``StopGeneration`` once this many chunks
+      are on disk (a simulated kill).
+
+  Returns:
+    Summary dict: ``sequences``, ``generated`` (this run), ``rejected``, ``wall_s``,
+    ``world_steps``, ``world_steps_per_s``, ``path``.
+
+  Raises:
+    ValueError: ``path`` holds a different dataset (left untouched), or bad args.
+    RuntimeError: a sequence diverged ``max_attempts`` times.
+  """
+  if backend not in backends.BACKENDS:
+    raise ValueError(f"backend must be one of {backends.BACKENDS}, got {backend!r}")
+  g = gen_config
+  if batch_size is None:
+    batch_size = g.chunk_size if backend == "cpu" else 256
+  if not isinstance(batch_size, int) or batch_size < 1:
+    raise ValueError(f"batch_size must be an integer >= 1, got {batch_size!r}")
+  if pool_chunks is None:
+    # GPU: one pool, so each manipulation round needs ceil(N / batch_size) batches
+    # (batches cost the same full or not). CPU: small pools keep resume granular.
+    pool_chunks = (max(1, -(-4 * batch_size // g.chunk_size)) if backend == "cpu"
+                   else -(-g.num_sequences // g.chunk_size))
+  n = g.num_sequences
+  splits = {"train": (0, g.num_train), "test": (g.num_train, g.num_train + g.num_test),
+            "validation": (g.num_train + g.num_test, n)}
+  spec = {"sim_config": dataclasses.asdict(sim_config),
+          "generate_config": dataclasses.asdict(gen_config), "backend": backend}
+  extra = {"seed": g.seed, "grid": sim_config.grid, "versions": _versions(),
+           "sim_config": spec["sim_config"], "generate_config": spec["generate_config"],
+           "backend": backend}
+  writer = dataset.DatasetWriter(path, spec, n, g.length, sim_config.num_vertices,
+                                 g.chunk_size, splits, extra=extra)
+  t0 = time.perf_counter()
+  summary = {"path": path, "sequences": n, "generated": 0, "world_steps": 0}
+  if writer.complete:
+    meta = writer.meta
+    summary.update(rejected=meta["rejected"], wall_s=0.0, world_steps_per_s=0.0)
+    return summary
+
+  simulator = backends.make_simulator(sim_config, backend, batch_size=batch_size,
+                                      **(backend_options or {}))
+  flat = cloth.flat_vertices(sim_config)
+  bar = None
+  if progress:
+    import tqdm  # pylint: disable=g-import-not-at-top
+    start_seq = writer.chunk_slice(writer.chunks_done).start if writer.chunks_done < writer.num_chunks else n
+    bar = tqdm.tqdm(total=n, initial=start_seq, unit="seq", desc="generate", smoothing=0.1)
+  world_steps = 0
+  try:
+    for first in range(writer.chunks_done, writer.num_chunks, pool_chunks):
+      chunks = list(range(first, min(first + pool_chunks, writer.num_chunks)))
+      out, steps = _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size)
+      world_steps += steps
+      for c, (verts, acts, hands, rejected) in zip(chunks, out):
+        writer.write_chunk(c, verts, acts, hands, rejected)
+        summary["generated"] += len(acts)
+        if bar is not None:
+          bar.update(len(acts))
+          bar.set_postfix(world_steps_per_s=f"{world_steps / (time.perf_counter() - t0):.0f}",
+                          rejected=sum(writer.rejected))
+        if stop_after_chunks is not None and writer.chunks_done >= stop_after_chunks:
+          raise StopGeneration(f"stopped after {writer.chunks_done} chunks (test hook)")
+  finally:
+    if bar is not None:
+      bar.close()
+  wall = time.perf_counter() - t0
+  stats = {"generation": {"wall_s": wall, "world_steps": world_steps,
+                          "world_steps_per_s": world_steps / max(wall, 1e-9),
+                          "batch_size": batch_size, "resumed": summary["generated"] < n}}
+  meta = writer.finalize(stats)
+  summary.update(rejected=meta["rejected"], wall_s=wall, world_steps=world_steps,
+                 world_steps_per_s=world_steps / max(wall, 1e-9))
+  return summary
+
+
+def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
+  """Simulates the sequences of ``chunks`` together; returns per-chunk arrays."""
+  l = g.length
+  sizes = [writer.chunk_slice(c).stop - writer.chunk_slice(c).start for c in chunks]
+  draws = [_Draws(rng.numpy_rng(g.seed, "data", c), s, g) for c, s in zip(chunks, sizes)]
+  owner = np.concatenate([np.full(s, k) for k, s in enumerate(sizes)])  # pool row -> chunk
+  local = np.concatenate([np.arange(s) for s in sizes])
+  total = len(owner)
+  verts = np.zeros((total, l + 1, sim_config.num_vertices, 3), np.float32)
+  acts = np.zeros((total, l, 6), np.float32)
+  hands = np.zeros((total, l), np.int32)
+  attempts = np.zeros(total, np.int64)
+  rejected = np.zeros(len(chunks), np.int64)
+  world_steps = 0
+  pending = np.arange(total)
+  while pending.size:
+    state = np.broadcast_to(flat, (pending.size, *flat.shape)).copy()
+    verts[pending, 0] = state
+    alive = np.ones(pending.size, bool)
+    for j in range(l):
+      rows = pending[alive]
+      if not rows.size:
+        break
+      a = np.zeros((rows.size, 6))
+      h = np.zeros(rows.size, np.int32)
+      # Sequences of one chunk share a draw table; map pool rows to (chunk, local).
+      for k in np.unique(owner[rows]):
+        sel = owner[rows] == k
+        a[sel], h[sel] = _actions(state[alive][sel], draws[k], local[rows[sel]], j,
+                                  sim_config, g)
+      res = simulate_grouped(simulator, state[alive], a, batch_size)
+      world_steps += int(res.world_steps.sum())
+      nxt = backends.shift_to_next_frame(res.vertices, a, res.grasped)
+      ok = ~res.diverged
+      acts[rows, j] = a
+      hands[rows, j] = h
+      verts[rows, j + 1] = nxt
+      idx = np.nonzero(alive)[0]
+      state[idx] = nxt
+      alive[idx[~ok]] = False
+    failed = pending[~alive]
+    for row in failed:
+      k, i = owner[row], local[row]
+      rejected[k] += 1
+      attempts[row] += 1
+      if attempts[row] >= g.max_attempts:
+        raise RuntimeError(
+            f"sequence {i} of chunk {chunks[k]} diverged {g.max_attempts} times; the "
+            f"SimConfig is unstable (try a smaller timestep or more solver iterations)")
+      redraw = _Draws(rng.numpy_rng(g.seed, "data", chunks[k], int(i), int(attempts[row])), 1, g)
+      draws[k].replace_row(i, redraw)
+    pending = failed
+  out = []
+  for k in range(len(chunks)):
+    sel = owner == k
+    out.append((verts[sel], acts[sel], hands[sel], int(rejected[k])))
+  return out, world_steps

@@ -1,0 +1,146 @@
+"""The manipulation format, grasp selection, and the lift/move/release/settle schedule.
+
+An action is 6 floats ``(g1x, g1y, g2x, g2y, dx, dy)`` in metres, in the frame of the
+current state (paper, Task Design): two grasp points and one shared horizontal
+displacement. A one-handed manipulation has ``g2 == g1`` (both hands at one point,
+physically the same as one hand).
+
+Grasping pins every cloth vertex whose xy distance to a grasp point is at most
+``pick_radius`` (all layers of a folded cloth). A grasp point that finds no vertex
+grasps nothing; when neither does, the cloth stays put.
+
+Motion (paper, Data Generation): both hands start where they grasp and move
+identically, so each pinned vertex keeps its offset to its hand and follows
+``start + hand_offset(t)``. The vertical offset grows at ``speed`` m/frame up to
+``lift_height`` (relative to the start height, so a grasp on a folded stack lifts
+the stack by ``lift_height``); the horizontal offset grows along ``(dx, dy)`` at
+``speed`` m/frame, simultaneously, until it reaches the displacement. The hands then
+release at the height they reached, and the cloth settles for ``settle_frames``
+frames. Time is continuous: the schedule is sampled at every physics step, so the
+timestep need not divide the frame length.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from emdjax.sim.config import SimConfig
+
+ACTION_SIZE = 6
+
+
+def check_actions(actions, batch: int | None = None, name: str = "actions") -> np.ndarray:
+  """Validates a batch of actions and returns it as float64 ``[B, 6]``.
+
+  Raises:
+    ValueError: naming ``name`` when the shape is not ``[B, 6]`` (or ``[batch, 6]``)
+      or a value is not finite.
+  """
+  a = np.asarray(actions, dtype=np.float64)
+  if a.ndim != 2 or a.shape[1] != ACTION_SIZE:
+    raise ValueError(f"{name} must have shape [B, {ACTION_SIZE}] "
+                     f"(g1x, g1y, g2x, g2y, dx, dy), got {a.shape}")
+  if batch is not None and a.shape[0] != batch:
+    raise ValueError(f"{name} has {a.shape[0]} rows, expected {batch}")
+  if not np.all(np.isfinite(a)):
+    bad = np.argwhere(~np.isfinite(a))[0]
+    raise ValueError(f"{name} must be finite; {name}[{bad[0]}, {bad[1]}] = {a[tuple(bad)]}")
+  return a
+
+
+def check_vertices(vertices, num_vertices: int, name: str = "vertices") -> np.ndarray:
+  """Validates a batch of states and returns it as float64 ``[B, V, 3]``.
+
+  Raises:
+    ValueError: naming ``name`` on a wrong shape or a non-finite value.
+  """
+  x = np.asarray(vertices, dtype=np.float64)
+  if x.ndim != 3 or x.shape[1:] != (num_vertices, 3):
+    raise ValueError(f"{name} must have shape [B, {num_vertices}, 3], got {x.shape}")
+  if not np.all(np.isfinite(x)):
+    raise ValueError(f"{name} must be finite")
+  return x
+
+
+def grasp_mask(vertices: np.ndarray, actions: np.ndarray, pick_radius: float) -> np.ndarray:
+  """Which vertices each action pins.
+
+  Args:
+    vertices: [B, V, 3] metres, the frame of the actions.
+    actions: [B, 6] ``(g1x, g1y, g2x, g2y, dx, dy)``.
+    pick_radius: metres; xy distance within which a grasp point pins a vertex.
+
+  Returns:
+    [B, V] bool, True for vertices within ``pick_radius`` of either grasp point.
+  """
+  xy = vertices[..., :2]
+  d1 = np.linalg.norm(xy - actions[:, None, 0:2], axis=-1)
+  d2 = np.linalg.norm(xy - actions[:, None, 2:4], axis=-1)
+  return (d1 <= pick_radius) | (d2 <= pick_radius)
+
+
+def move_time(displacement_norm, config: SimConfig):
+  """Seconds from grasp to release: the longer of the lift and the move."""
+  frames = np.maximum(displacement_norm, config.lift_height) / config.speed
+  return frames * config.frame_dt
+
+
+def num_move_steps(displacement_norm, config: SimConfig) -> np.ndarray:
+  """Physics steps with the hands holding the cloth, ``ceil(move_time / timestep)``."""
+  t = move_time(np.asarray(displacement_norm, dtype=np.float64), config)
+  return np.ceil(t / config.timestep - 1e-9).astype(np.int64)
+
+
+def num_settle_steps(config: SimConfig) -> int:
+  """Physics steps after release: ``settle_frames`` frames, rounded up."""
+  return int(math.ceil(config.settle_frames * config.frame_dt / config.timestep - 1e-9))
+
+
+def num_frames(displacement_norm, config: SimConfig) -> np.ndarray:
+  """Animation frames of a manipulation (move + settle), for grouping by duration."""
+  t = move_time(np.asarray(displacement_norm, dtype=np.float64), config)
+  return np.ceil(t / config.frame_dt - 1e-9).astype(np.int64) + config.settle_frames
+
+
+def hand_offset(t, displacement, config: SimConfig, xp=np):
+  """Offset of every hand from its start at time ``t`` seconds after grasping.
+
+  Args:
+    t: [...] seconds (clipped to the move time by the caller's schedule).
+    displacement: [..., 2] metres, ``(dx, dy)``.
+    config: the motion parameters.
+    xp: ``numpy`` or ``jax.numpy`` (the MJX backend evaluates this under jit).
+
+  Returns:
+    [..., 3] metres.
+  """
+  frames = t / config.frame_dt
+  travelled = config.speed * frames
+  norm = xp.sqrt(xp.sum(displacement * displacement, axis=-1))
+  horizontal = xp.minimum(travelled, norm)
+  unit = displacement / xp.maximum(norm, 1e-12)[..., None]
+  vertical = xp.minimum(travelled, config.lift_height) + xp.zeros_like(horizontal)
+  horizontal = horizontal + xp.zeros_like(vertical)
+  return xp.concatenate([unit * horizontal[..., None], vertical[..., None]], axis=-1)
+
+
+def pin_targets(step, displacement, config: SimConfig, xp=np):
+  """Hand offset at physics step ``step`` and the velocity that reaches the next one.
+
+  The velocity is the finite difference to the next step's offset, so that a pinned
+  vertex advanced by the integrator lands on the schedule.
+
+  Args:
+    step: [...] int, physics step index (0 = grasp).
+    displacement: [..., 2] metres.
+
+  Returns:
+    (offset [..., 3] metres, velocity [..., 3] m/s).
+  """
+  dt = config.timestep
+  t0 = step * dt
+  now = hand_offset(t0, displacement, config, xp)
+  nxt = hand_offset(t0 + dt, displacement, config, xp)
+  return now, (nxt - now) / dt

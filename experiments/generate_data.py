@@ -1,0 +1,83 @@
+r"""Generates the cloth manipulation dataset (paper, Data Generation).
+
+CPU (C MuJoCo on all cores):
+  python experiments/generate_data.py --out=data/cloth
+
+GPU (MJX warp, one H100; the full default dataset in one run):
+  python experiments/generate_data.py --out=data/cloth --backend=mjx --batch_size=512
+
+Killed and restarted with the same flags, it finishes the same dataset.
+"""
+
+import dataclasses
+import json
+import os
+import sys
+
+from absl import app
+from absl import flags
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from emdjax.sim import generate  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.sim.config import GenerateConfig, SimConfig  # pylint: disable=g-import-not-at-top,wrong-import-position
+
+_OUT = flags.DEFINE_string("out", None, "output dataset directory", required=True)
+_BACKEND = flags.DEFINE_enum("backend", "cpu", ["cpu", "mjx"], "simulator backend")
+_BATCH = flags.DEFINE_integer("batch_size", None, "worlds per simulator call "
+                              "(default: chunk_size on cpu, 256 on mjx)")
+_POOL = flags.DEFINE_integer("pool_chunks", None, "chunks simulated together "
+                             "(default: cpu, enough for 4 batches; mjx, all)")
+_NTHREAD = flags.DEFINE_integer("nthread", 0, "cpu backend threads (0: all CPUs)")
+_NACON = flags.DEFINE_integer("naconmax_per_world", None, "mjx contact buffer per world")
+_NJMAX = flags.DEFINE_integer("njmax", None, "mjx constraint rows per world")
+_PROGRESS = flags.DEFINE_bool("progress", True, "show a progress bar")
+
+
+def _define_config_flags(cls, prefix=""):
+  """One flag per scalar field of a config dataclass, defaulting to its default."""
+  out = {}
+  for f in dataclasses.fields(cls):
+    default = f.default
+    name = prefix + f.name
+    if isinstance(default, bool):
+      out[f.name] = flags.DEFINE_bool(name, default, f"{cls.__name__}.{f.name}")
+    elif isinstance(default, int):
+      out[f.name] = flags.DEFINE_integer(name, default, f"{cls.__name__}.{f.name}")
+    elif isinstance(default, float):
+      out[f.name] = flags.DEFINE_float(name, default, f"{cls.__name__}.{f.name}")
+    elif isinstance(default, str):
+      out[f.name] = flags.DEFINE_string(name, default, f"{cls.__name__}.{f.name}")
+  return out
+
+
+_SIM_FLAGS = _define_config_flags(SimConfig)
+_GEN_FLAGS = _define_config_flags(GenerateConfig)
+
+
+def main(argv):
+  del argv
+  sim_config = SimConfig(**{k: v.value for k, v in _SIM_FLAGS.items()})
+  gen_config = GenerateConfig(**{k: v.value for k, v in _GEN_FLAGS.items()})
+  options = {}
+  if _BACKEND.value == "cpu":
+    options["nthread"] = _NTHREAD.value
+  else:
+    if _NACON.value:
+      options["naconmax_per_world"] = _NACON.value
+    if _NJMAX.value:
+      options["njmax"] = _NJMAX.value
+  summary = generate.generate(_OUT.value, sim_config, gen_config, backend=_BACKEND.value,
+                              batch_size=_BATCH.value, progress=_PROGRESS.value,
+                              pool_chunks=_POOL.value, backend_options=options)
+  print(f"dataset    {summary['path']}")
+  print(f"sequences  {summary['sequences']} ({summary['generated']} generated this run)")
+  print(f"rejected   {summary['rejected']}")
+  print(f"wall time  {summary['wall_s']:.1f} s")
+  print(f"throughput {summary['world_steps_per_s']:.0f} world-steps/s "
+        f"({summary['world_steps']} world-steps)")
+  print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,145 @@
+"""Tests of emdjax.sim.generate: determinism, resume, refusals, grasp modes."""
+
+import dataclasses
+import json
+import os
+
+import numpy as np
+import pytest
+
+from emdjax.data import dataset
+from emdjax.sim import cloth
+from emdjax.sim import generate
+from emdjax.sim.config import GenerateConfig, SimConfig
+
+SIM = SimConfig(grid=7, settle_frames=4, rest_speed=10.0)
+GEN = GenerateConfig(num_train=4, num_test=2, num_val=1, chunk_size=2, max_displacement=0.3,
+                     seed=3)
+
+
+def _files(path):
+  return {n: np.load(os.path.join(path, f"{n}.npy")) for n in ("vertices", "actions", "hands")}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+  path = str(tmp_path_factory.mktemp("ref") / "ds")
+  summary = generate.generate(path, SIM, GEN, batch_size=3, progress=False)
+  return path, summary
+
+
+def test_summary_and_contents(reference):
+  path, summary = reference
+  assert summary["sequences"] == 7 and summary["generated"] == 7
+  assert summary["rejected"] == 0 and summary["world_steps_per_s"] > 0
+  meta = dataset.load_meta(path)
+  assert meta["complete"] is True and meta["seed"] == 3 and meta["grid"] == 7
+  assert meta["sim_config"]["grid"] == 7 and meta["generate_config"]["num_train"] == 4
+  assert meta["versions"]["mujoco"]
+  f = _files(path)
+  assert f["vertices"].shape == (7, 4, 49, 3) and f["vertices"].dtype == np.float32
+  assert f["actions"].shape == (7, 3, 6) and f["hands"].shape == (7, 3)
+  np.testing.assert_allclose(f["vertices"][:, 0], np.broadcast_to(
+      cloth.flat_vertices(SIM), (7, 49, 3)), atol=1e-6)
+  one = f["hands"] == 1
+  np.testing.assert_array_equal(f["actions"][one][:, 0:2], f["actions"][one][:, 2:4])
+  assert np.all(np.abs(f["actions"][..., 4:]) <= GEN.max_displacement)
+  # Grasp points lie on vertices of the state they act on (network frame).
+  for n in range(7):
+    for i in range(3):
+      d = np.linalg.norm(f["vertices"][n, i, :, :2] - f["actions"][n, i, 0:2], axis=1)
+      assert d.min() < 1e-5
+
+
+def test_same_seed_same_dataset_and_batching_does_not_matter(reference, tmp_path):
+  path, _ = reference
+  other = str(tmp_path / "again")
+  generate.generate(other, SIM, GEN, batch_size=5, pool_chunks=1, progress=False)
+  a, b = _files(path), _files(other)
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k])
+  third = str(tmp_path / "seed")
+  generate.generate(third, SIM, dataclasses.replace(GEN, seed=4), batch_size=3, progress=False)
+  assert not np.array_equal(a["actions"], _files(third)["actions"])
+
+
+def test_resume_after_kill_is_identical(reference, tmp_path):
+  path, _ = reference
+  out = str(tmp_path / "killed")
+  with pytest.raises(generate.StopGeneration):
+    generate.generate(out, SIM, GEN, batch_size=3, pool_chunks=1, progress=False,
+                      stop_after_chunks=2)
+  with pytest.raises(dataset.IncompleteDatasetError, match="incomplete"):
+    dataset.load(out, "train")
+  summary = generate.generate(out, SIM, GEN, batch_size=3, progress=False)
+  assert summary["generated"] == 3  # 2 chunks of 2 were already on disk
+  a, b = _files(path), _files(out)
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k])
+  again = generate.generate(out, SIM, GEN, batch_size=3, progress=False)
+  assert again["generated"] == 0
+
+
+def test_different_dataset_at_path_is_refused_and_untouched(reference):
+  path, _ = reference
+  before = {n: os.path.getmtime(os.path.join(path, n)) for n in os.listdir(path)}
+  meta = open(os.path.join(path, "meta.json")).read()
+  with pytest.raises(ValueError, match="different dataset.*num_train"):
+    generate.generate(path, SIM, dataclasses.replace(GEN, num_train=5), progress=False)
+  with pytest.raises(ValueError, match="different dataset.*grid"):
+    generate.generate(path, dataclasses.replace(SIM, grid=8), GEN, progress=False)
+  assert open(os.path.join(path, "meta.json")).read() == meta
+  assert before == {n: os.path.getmtime(os.path.join(path, n)) for n in os.listdir(path)}
+
+
+def test_non_dataset_directory_is_refused(tmp_path):
+  (tmp_path / "x.txt").write_text("mine")
+  with pytest.raises(ValueError, match="non-empty directory"):
+    generate.generate(str(tmp_path), SIM, GEN, progress=False)
+  assert (tmp_path / "x.txt").read_text() == "mine"
+
+
+def test_bad_arguments(tmp_path):
+  with pytest.raises(ValueError, match="backend"):
+    generate.generate(str(tmp_path / "a"), SIM, GEN, backend="tpu", progress=False)
+  with pytest.raises(ValueError, match="batch_size"):
+    generate.generate(str(tmp_path / "b"), SIM, GEN, batch_size=0, progress=False)
+  with pytest.raises(ValueError, match="GenerateConfig.grasp_mode"):
+    GenerateConfig(grasp_mode="edge")
+
+
+def test_diverging_config_is_rejected_and_counted(tmp_path):
+  # Nothing is ever at rest: every draw is rejected until max_attempts.
+  sim = dataclasses.replace(SIM, rest_speed=1e-9)
+  gen = dataclasses.replace(GEN, num_train=1, num_test=0, num_val=0, max_attempts=2)
+  with pytest.raises(RuntimeError, match="diverged 2 times"):
+    generate.generate(str(tmp_path / "d"), sim, gen, progress=False)
+
+
+def test_outline_mode_picks_outline_vertices(tmp_path):
+  flat = cloth.flat_vertices(SimConfig(grid=21))
+  mask = generate.outline_mask(flat, 21, 0.05)
+  border = np.zeros((21, 21), bool)
+  border[[0, -1], :] = border[:, [0, -1]] = True
+  np.testing.assert_array_equal(mask, border.ravel())  # spacing 7 cm > width 5 cm
+  gen = dataclasses.replace(GEN, grasp_mode="outline", num_train=2, num_test=0, num_val=0)
+  path = str(tmp_path / "o")
+  generate.generate(path, SIM, gen, progress=False)
+  acts = np.load(os.path.join(path, "actions.npy"))
+  g = acts[:, 0, 0:2]  # first grasps act on the flat square: on its border
+  assert np.all(np.isclose(np.abs(g), 0.7).any(axis=1))
+
+
+def test_launcher_end_to_end(tmp_path):
+  import subprocess, sys  # pylint: disable=g-import-not-at-top,multiple-imports
+  out = str(tmp_path / "launch")
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  res = subprocess.run(
+      [sys.executable, os.path.join(root, "experiments", "generate_data.py"), f"--out={out}",
+       "--grid=7", "--settle_frames=4", "--rest_speed=10", "--num_train=2", "--num_test=1",
+       "--num_val=1", "--chunk_size=2", "--max_displacement=0.3", "--batch_size=2"],
+      capture_output=True, text=True, timeout=300, cwd=root)
+  assert res.returncode == 0, res.stderr[-3000:]
+  assert "world-steps/s" in res.stdout
+  assert dataset.load(out, "validation").vertices.shape == (1, 4, 49, 3)
+  assert json.load(open(os.path.join(out, "meta.json")))["complete"] is True

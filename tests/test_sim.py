@@ -1,0 +1,188 @@
+"""Tests of emdjax.sim: model layout, manipulation schedule, fold fidelity, backends."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from emdjax.sim import backends
+from emdjax.sim import cloth
+from emdjax.sim import manipulation as manip
+from emdjax.sim.config import SimConfig
+
+# The default cloth (21 x 21): the coarsest grid measured to keep folds.
+CFG = SimConfig()
+# A tiny cloth for tests of plumbing rather than fidelity.
+TINY = SimConfig(grid=7, settle_frames=4, rest_speed=10.0)
+
+
+def _area(vertices, grid, cell=0.0625):
+  """Covered xy area (m^2) at ``cell`` resolution, mesh sampled 4 x 4 per quad."""
+  x = vertices.reshape(grid, grid, 3)
+  pts = [x.reshape(-1, 3)]
+  for a in np.linspace(0, 1, 4, endpoint=False):
+    for b in np.linspace(0, 1, 4, endpoint=False):
+      pts.append(((1 - a) * (1 - b) * x[:-1, :-1] + a * (1 - b) * x[1:, :-1] +
+                  (1 - a) * b * x[:-1, 1:] + a * b * x[1:, 1:]).reshape(-1, 3))
+  cells = np.unique(np.floor(np.concatenate(pts)[:, :2] / cell).astype(int), axis=0)
+  return len(cells) * cell**2
+
+
+@pytest.fixture(scope="module")
+def cpu_sim():
+  return backends.make_simulator(CFG, "cpu")
+
+
+@pytest.fixture(scope="module")
+def tiny_sim():
+  return backends.make_simulator(TINY, "cpu")
+
+
+def test_vertex_order_matches_model():
+  cfg = SimConfig(grid=5)
+  model = cloth.build_model(cfg)
+  np.testing.assert_allclose(cloth.vertex_rest_positions(model, cfg),
+                             cloth.flat_vertices(cfg), atol=1e-12)
+  flat = cloth.flat_vertices(cfg)
+  n = cfg.grid
+  np.testing.assert_allclose(flat[0], [-0.7, -0.7, 0.03])
+  np.testing.assert_allclose(flat[n - 1], [-0.7, 0.7, 0.03])
+  np.testing.assert_allclose(flat[(n - 1) * n], [0.7, -0.7, 0.03])
+  assert "<flexcomp" in cloth.build_mjcf(cfg) and 'selfcollide="auto"' in cloth.build_mjcf(cfg)
+
+
+def test_grid_below_three_is_refused():
+  with pytest.raises(ValueError, match="SimConfig.grid"):
+    SimConfig(grid=2)
+  with pytest.raises(ValueError, match="SimConfig.solver"):
+    SimConfig(solver="PGS")
+
+
+def test_schedule():
+  cfg = SimConfig(timestep=0.005)
+  # Lift (7.5 frames) shorter than a 1 m move (50 frames): move time decides.
+  assert manip.num_frames(1.0, cfg) == 50 + cfg.settle_frames
+  assert manip.num_frames(0.0, cfg) == 8 + cfg.settle_frames
+  off = manip.hand_offset(np.array([0.0, 4 * cfg.frame_dt, 100.0]),
+                          np.array([[0.3, 0.4]] * 3), cfg)
+  np.testing.assert_allclose(off[0], 0)
+  np.testing.assert_allclose(off[1], [0.08 * 0.6, 0.08 * 0.8, 0.08])
+  np.testing.assert_allclose(off[2], [0.3, 0.4, cfg.lift_height])
+  offset, vel = manip.pin_targets(np.array([0]), np.array([[1.0, 0.0]]), cfg)
+  speed = 0.02 / cfg.frame_dt  # m/s
+  np.testing.assert_allclose(vel[0], [speed, 0, speed], rtol=1e-9)
+
+
+def test_bad_actions_are_refused(tiny_sim):
+  cpu_sim = tiny_sim
+  flat = cloth.flat_vertices(TINY)[None]
+  with pytest.raises(ValueError, match="actions must have shape"):
+    cpu_sim.simulate(flat, np.zeros((1, 5)))
+  with pytest.raises(ValueError, match="actions must be finite"):
+    cpu_sim.simulate(flat, np.array([[0, 0, 0, 0, np.nan, 0]]))
+  with pytest.raises(ValueError, match="actions has 2 rows"):
+    cpu_sim.simulate(flat, np.zeros((2, 6)))
+  with pytest.raises(ValueError, match="vertices must have shape"):
+    cpu_sim.simulate(flat[:, :10], np.zeros((1, 6)))
+  with pytest.raises(ValueError, match="backend must be one of"):
+    backends.make_simulator(CFG, "gpu")
+  step = backends.make_step_fn(cpu_sim)
+  with pytest.raises(ValueError, match="action"):
+    step(flat[0], np.zeros(7))
+
+
+def test_grasp_off_cloth_leaves_it_unchanged(cpu_sim):
+  flat = cloth.flat_vertices(CFG)
+  res = cpu_sim.simulate(flat[None], np.array([[1.0, 1.0, 1.2, -0.9, 0.5, 0.3]]))
+  assert not res.grasped[0] and not res.diverged[0]
+  np.testing.assert_array_equal(res.vertices[0], flat)
+  assert res.world_steps[0] == 0
+  nxt = backends.make_step_fn(cpu_sim)(flat, np.array([1.0, 1.0, 1.0, 1.0, 0.5, 0.3]))
+  np.testing.assert_allclose(nxt, flat, atol=1e-6)  # no frame shift without a grasp
+
+
+def test_one_corner_fold_reaches_target_and_stays(cpu_sim):
+  flat = cloth.flat_vertices(CFG)
+  action = np.array([[-0.7, -0.7, -0.7, -0.7, 0.7, 0.7]])  # corner to the centre
+  res = cpu_sim.simulate(flat[None], action)
+  assert res.grasped[0] and not res.diverged[0], res.max_speed
+  v = res.vertices[0]
+  assert np.linalg.norm(v[0, :2]) < 0.05  # grasped corner near its target
+  assert v[0, 2] < 0.1  # and down on the cloth
+  longer = dataclasses.replace(CFG, settle_frames=3 * CFG.settle_frames)
+  res2 = backends.make_simulator(longer, "cpu").simulate(flat[None], action)
+  assert np.abs(res2.vertices[0] - v).max() < 0.03  # stays folded
+  assert np.linalg.norm(res2.vertices[0, 0, :2]) < 0.05
+  # Network frame: the next state is shifted by the displacement.
+  nxt = backends.make_step_fn(cpu_sim)(flat, action[0])
+  np.testing.assert_allclose(nxt, v - [0.7, 0.7, 0], atol=1e-5)
+
+
+def test_two_corner_half_fold_halves_area(cpu_sim):
+  flat = cloth.flat_vertices(CFG)
+  n = CFG.grid
+  res = cpu_sim.simulate(flat[None], np.array([[-0.7, -0.7, 0.7, -0.7, 0.0, 1.4]]))
+  assert not res.diverged[0], res.max_speed
+  ratio = _area(res.vertices[0], n) / _area(flat, n)
+  assert 0.4 < ratio < 0.65, ratio
+  np.testing.assert_allclose(res.vertices[0, [0, (n - 1) * n], 1], 0.7, atol=0.06)
+
+
+def test_batch_equals_single(tiny_sim):
+  cpu_sim = tiny_sim
+  flat = cloth.flat_vertices(TINY)
+  acts = np.array([[-0.7, -0.7, -0.7, -0.7, 0.3, 0.2], [0.7, 0.7, 0.7, 0.7, -0.1, 0.0],
+                   [3.0, 3.0, 3.0, 3.0, 0.1, 0.1]])
+  both = cpu_sim.simulate(np.stack([flat] * 3), acts)
+  for i in range(3):
+    one = cpu_sim.simulate(flat[None], acts[i:i + 1])
+    np.testing.assert_array_equal(one.vertices[0], both.vertices[i])
+  assert list(both.grasped) == [True, True, False]
+
+
+def test_divergence_is_flagged():
+  cfg = dataclasses.replace(TINY, rest_speed=1e-6)  # nothing is ever "at rest"
+  sim = backends.make_simulator(cfg, "cpu")
+  res = sim.simulate(cloth.flat_vertices(cfg)[None],
+                     np.array([[-0.7, -0.7, -0.7, -0.7, 0.2, 0.0]]))
+  assert res.diverged[0]
+  with pytest.raises(RuntimeError, match="diverged"):
+    backends.make_step_fn(sim)(cloth.flat_vertices(cfg), np.array([-0.7, -0.7, -0.7, -0.7, 0.2, 0.0]))
+
+
+@pytest.mark.slow
+def test_mjx_warp_cpu_matches_cpu():
+  pytest.importorskip("warp")
+  cfg = SimConfig(grid=7, settle_frames=4, rest_speed=10.0)
+  flat = cloth.flat_vertices(cfg)
+  acts = np.array([[-0.7, -0.7, -0.7, -0.7, 0.3, 0.3], [5.0, 5.0, 5.0, 5.0, 0.1, 0.1],
+                   [0.7, 0.7, 0.7, 0.7, -0.2, 0.0]])
+  x = np.stack([flat] * 3)
+  ref = backends.make_simulator(cfg, "cpu").simulate(x, acts)
+  sim = backends.make_simulator(cfg, "mjx", batch_size=4)
+  got = sim.simulate(x, acts)
+  assert not got.overflow.any()
+  np.testing.assert_array_equal(got.grasped, ref.grasped)
+  np.testing.assert_array_equal(got.world_steps, ref.world_steps)
+  # float32 (warp) vs float64 (C MuJoCo): one-handed moves agree to ~1e-7 m here.
+  np.testing.assert_allclose(got.vertices, ref.vertices, atol=1e-3)
+  # Another manipulation length reuses the compiled program (the step is traced).
+  sim.simulate(x[:1], np.array([[-0.7, -0.7, -0.7, -0.7, 0.05, 0.0]]))
+  assert sim._advance._cache_size() == 1  # pylint: disable=protected-access
+
+
+@pytest.mark.slow
+def test_mjx_overflow_is_flagged():
+  pytest.importorskip("warp")
+  cfg = SimConfig(grid=7, settle_frames=1, rest_speed=10.0)
+  flat = cloth.flat_vertices(cfg)
+  acts = np.array([[-0.7, -0.7, -0.7, -0.7, 0.1, 0.0]])
+  sim = backends.make_simulator(cfg, "mjx", batch_size=1, naconmax_per_world=2,
+                                raise_on_overflow=False)
+  res = sim.simulate(flat[None], acts)
+  assert res.overflow[0] and res.diverged[0]
+  strict = backends.make_simulator(cfg, "mjx", batch_size=1, naconmax_per_world=2)
+  with pytest.raises(RuntimeError, match="MJX buffer overflow"):
+    strict.simulate(flat[None], acts)
+  with pytest.raises(ValueError, match="batch_size"):
+    backends.make_simulator(cfg, "mjx")
