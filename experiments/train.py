@@ -22,7 +22,6 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 from emdjax import configs  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.data import augment, dataset  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.train import trainer  # pylint: disable=g-import-not-at-top,wrong-import-position
 
@@ -71,21 +70,12 @@ def main(argv):
   except ValueError as err:
     raise app.UsageError(str(err)) from err
   augment_config = _replace(data_config.AugmentConfig(), batch_size=_BATCH.value)
-  voxel_config = e.voxel
-  train_split = jax.device_put(dataset.load(_DATA.value, "train"))
-  val_split = jax.device_put(dataset.load(_DATA.value, "validation"))
-  num_val = augment.num_examples(val_split)
-  val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
-
-  def sample_fn(split, key):
-    return augment.sample_batch(key, split, voxel_config, augment_config)
-
   print(f"training {e.name} ({e.description}) in {_WORKDIR.value}: "
-        f"{e.train.num_steps} steps of {augment_config.batch_size}, {num_val} validation "
-        f"examples, device {jax.devices()[0].platform}", flush=True)
+        f"{e.train.num_steps} steps of {augment_config.batch_size}, "
+        f"device {jax.devices()[0].platform}", flush=True)
   try:
-    summary = trainer.train(e, sample_fn, train_split, val, _WORKDIR.value,
-                            progress=_PROGRESS.value)
+    summary = trainer.train_on_dataset(e, _DATA.value, _WORKDIR.value, augment_config,
+                                       progress=_PROGRESS.value)
   except trainer.TrainingDiverged as err:
     print(f"error: {err}", file=sys.stderr)
     return 1

@@ -355,3 +355,34 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
   return {"step": step, "learning_rate": learning_rate(state),
           "best_val_loss_s": meta["best_val_loss_s"], "best_step": meta["best_step"],
           "steps_per_s": (step - start_step) / max(elapsed, 1e-9), "losses": names}
+
+
+def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
+                     augment_config: Any = None, *, progress: bool = True) -> dict[str, Any]:
+  """``train`` on a generated dataset: the paper's sampler, its whole validation split.
+
+  Args:
+    experiment: the configuration (``experiment.voxel`` decides what the net sees).
+    data_dir: a dataset written by ``emdjax.sim.generate`` (train and validation
+      splits are used).
+    workdir: run directory.
+    augment_config: ``emdjax.data.config.AugmentConfig`` (default: the paper's).
+    progress: show a progress bar.
+
+  Returns:
+    ``train``'s summary, plus ``num_val`` (validation examples).
+  """
+  from emdjax.data import augment, dataset  # pylint: disable=g-import-not-at-top
+  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  augment_config = augment_config or data_config.AugmentConfig()
+  voxel_config = experiment.voxel
+  train_split = jax.device_put(dataset.load(data_dir, "train"))
+  val_split = jax.device_put(dataset.load(data_dir, "validation"))
+  num_val = augment.num_examples(val_split)
+  val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
+
+  def sample_fn(split, key):
+    return augment.sample_batch(key, split, voxel_config, augment_config)
+
+  summary = train(experiment, sample_fn, train_split, val, workdir, progress=progress)
+  return {**summary, "num_val": num_val}

@@ -1,0 +1,137 @@
+r"""The main job, small: generate cloth data, train a small EM*D net, plan, score.
+
+  ./scripts/quickstart.sh            # = python experiments/quickstart.py
+
+On the CPU in about 10 minutes (2 cores): a small dataset from the C MuJoCo cloth,
+a small-width C4 model trained for a few hundred batches with the paper's Manhattan
+rule, then closed-loop planning of test tasks executed in the simulator, printed
+next to the do-nothing and dataset-action baselines, and figures (predictions, plans,
+training curves). Everything lands under ``--out`` (default outputs/quickstart); a
+rerun resumes the dataset and the training run found there. It is a smoke-scale run:
+for the paper's numbers use the launchers with their defaults on a GPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import jax
+import numpy as np
+from absl import app, flags
+
+from emdjax import configs, rng
+from emdjax.data import dataset
+from emdjax.data import tasks as tasks_lib
+from emdjax.data import voxel
+from emdjax.eval import figures, planning, prediction
+from emdjax.model import emd
+from emdjax.train import checkpoint, trainer
+
+_OUT = flags.DEFINE_string("out", "outputs/quickstart", "Output directory.")
+_SEED = flags.DEFINE_integer("seed", 0, "The run's one seed.")
+_GRID = flags.DEFINE_integer("grid", 15, "Cloth vertices per side.")
+_SEQUENCES = flags.DEFINE_list("sequences", ["32", "8", "8"],
+                               "Train, test and validation sequences.")
+_STEPS = flags.DEFINE_integer("steps", 400, "Training batches.")
+_FEATURES = flags.DEFINE_list("features", ["8", "8", "16", "16", "32", "64"],
+                              "Encoder feature maps of the small model.")
+_LR = flags.DEFINE_float("learning_rate", 1e-3, "Manhattan step (the paper's 5e-5 is for "
+                         "1.25 M batches; a few hundred need larger steps).")
+_TASKS = flags.DEFINE_integer("tasks", 2, "Planning tasks per subsequence type.")
+
+
+def _experiment(steps: int, features, lr: float, seed: int, subdivide: int):
+  e = configs.experiment("C4")
+  model = dataclasses.replace(e.model, features=tuple(int(f) for f in features))
+  train = dataclasses.replace(e.train, num_steps=steps, eval_every=max(1, steps // 4),
+                              log_every=max(1, steps // 20), checkpoint_every=steps,
+                              learning_rate=lr, seed=seed, patience=2)
+  return dataclasses.replace(e, model=model, train=train,
+                             voxel=dataclasses.replace(e.voxel, subdivide=subdivide))
+
+
+def main(argv):
+  del argv
+  t_start = time.perf_counter()
+  out = os.path.abspath(_OUT.value)
+  os.makedirs(out, exist_ok=True)
+  from emdjax.sim import backends, generate  # pylint: disable=g-import-not-at-top
+
+  # 1. Data.
+  num_train, num_test, num_val = (int(s) for s in _SEQUENCES.value)
+  sim_config = configs.SimConfig(grid=_GRID.value)
+  gen_config = configs.GenerateConfig(num_train=num_train, num_test=num_test, num_val=num_val,
+                                      seed=_SEED.value, chunk_size=8)
+  data_dir = os.path.join(out, "data")
+  print(f"[1/4] generating {gen_config.num_sequences} sequences of {gen_config.length} "
+        f"manipulations ({sim_config.grid}x{sim_config.grid} cloth, C MuJoCo) in {data_dir}",
+        flush=True)
+  summary = generate.generate(data_dir, sim_config, gen_config, backend="cpu")
+  print(f"      {summary['sequences']} sequences, {summary['rejected']} rejected, "
+        f"{summary['wall_s']:.0f} s", flush=True)
+
+  # 2. Train.
+  subdivide = voxel.subdivision_for(sim_config.spacing, configs.VoxelConfig())
+  exp = _experiment(_STEPS.value, _FEATURES.value, _LR.value, _SEED.value, subdivide)
+  run_dir = os.path.join(out, "run_C4_small")
+  print(f"[2/4] training {exp.name} (features {exp.model.features}) for "
+        f"{exp.train.num_steps} batches in {run_dir}", flush=True)
+  result = trainer.train_on_dataset(exp, data_dir, run_dir)
+  print(f"      best validation loss_s {result['best_val_loss_s']:.5f} at step "
+        f"{result['best_step']}", flush=True)
+  params, _ = checkpoint.load_params(run_dir, "best")
+  model = emd.make_model(exp.model)
+
+  # 3. Prediction scores and figure on the test split.
+  test = dataset.load(data_dir, "test")
+  scores = prediction.summarize_scores(prediction.prediction_scores(
+      params, test, exp.model, exp.voxel, key=rng.stream(_SEED.value, "eval")))
+  print("[3/4] test prediction: " + ", ".join(
+      f"{p} MSE {scores['mse'][p]['mean']:.4f} binary {scores['binary'][p]['mean']:.4f}"
+      for p in prediction.PATHWAYS), flush=True)
+  from emdjax.data import augment  # pylint: disable=g-import-not-at-top
+  batch, _ = augment.examples(jax.device_put(test), exp.voxel, 0, 4)
+  rec = jax.vmap(lambda s: model.decode(params, model.encode(params, s)))(batch.s_after)
+  pred = jax.vmap(lambda s, a: model.decode(params, model.manipulate(
+      params, model.encode(params, s), a)))(batch.s_before, batch.action)
+  figures.prediction_rows(os.path.join(out, "predictions.png"), batch.s_before,
+                          batch.s_after, np.asarray(rec), np.asarray(pred), batch.action)
+
+  # 4. Closed-loop planning in the simulator.
+  batch_step = backends.make_batch_step_fn(backends.make_simulator(sim_config, "cpu"))
+  all_tasks = tasks_lib.planning_tasks(test, kinds=((1, 0), (1, 1), (2, 0)),
+                                       per_kind=_TASKS.value,
+                                       key=rng.step_key(rng.stream(_SEED.value, "eval"), 0))
+  report = {"scores": scores, "planning": {}}
+  print("[4/4] closed-loop planning (binary error to the goal; lower is better):", flush=True)
+  for (n, i), tasks in all_tasks.items():
+    kind = f"{n}-{i}"
+    res = planning.closed_loop_batch(model, params, tasks, batch_step, exp.voxel, exp.plan,
+                                     rng.step_key(rng.stream(_SEED.value, "plan"), n * 10 + i))
+    nothing = planning.do_nothing(tasks, exp.voxel)
+    truth = planning.execute_actions(tasks, np.asarray(tasks.actions), batch_step, exp.voxel)
+    report["planning"][kind] = {"planned": planning.summarize(res),
+                                "do_nothing": planning.summarize(nothing),
+                                "dataset_actions": planning.summarize(truth)}
+    print(f"      {kind}: planned {res.errors.mean():.4f}  do-nothing "
+          f"{nothing.errors.mean():.4f}  dataset actions {truth.errors.mean():.4f}  "
+          f"({len(res.errors)} tasks, {res.plan_seconds / len(res.errors):.2f} s planning "
+          f"per task)", flush=True)
+    observe = jax.jit(jax.vmap(lambda v: voxel.observe(v, exp.voxel)))
+    figures.plan_rows(os.path.join(out, f"plans_{kind}.png"),
+                      np.asarray(observe(tasks.start_vertices)),
+                      np.asarray(observe(tasks.goal_vertices)), list(res.actions),
+                      list(res.predicted), list(res.achieved), errors=list(res.errors))
+    figures.search_progress(os.path.join(out, f"search_{kind}.png"), res.search_losses[0])
+  with open(os.path.join(out, "report.json"), "w") as f:
+    json.dump(report, f, indent=1)
+  print(f"done in {time.perf_counter() - t_start:.0f} s. Outputs in {out}: report.json, "
+        f"predictions.png, plans_*.png, search_*.png, run_C4_small/curves.png, data/",
+        flush=True)
+
+
+if __name__ == "__main__":
+  app.run(main)
