@@ -13,6 +13,7 @@ With ``--steps > 0`` there is no settling, so the ``diverged`` column (which inc
 "not at rest") counts every world; it is meaningful only with ``--steps=0``.
 """
 
+import dataclasses
 import json
 import os
 import resource
@@ -130,17 +131,143 @@ def sim_task() -> list[dict]:
   return rows
 
 
+_CONFIG = flags.DEFINE_string("config", "C4", "train/plan: paper configuration")
+_WORKDIR = flags.DEFINE_string("workdir", None, "plan: trained run to plan with (default: "
+                               "random init)")
+_BATCH = flags.DEFINE_integer("batch_size", 16, "train: batch size")
+_STEPS_PER_CALL = flags.DEFINE_list("steps_per_call", ["100"], "train: steps per jitted call")
+_PLAN_LENGTHS = flags.DEFINE_list("plan_lengths", ["1", "2", "3"], "plan: plan lengths")
+_PLAN_BATCH = flags.DEFINE_list("plan_batch", ["64", "256"], "plan: tasks per plan_batch call")
+_MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode "
+                          "(default: the configuration's)")
+_PAPER_STEPS = 1_250_000
+
+
+def _timed(fn, repeats):
+  import jax  # pylint: disable=g-import-not-at-top
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(0))
+  first = time.perf_counter() - t0
+  times = []
+  for r in range(1, repeats + 1):
+    t = time.perf_counter()
+    jax.block_until_ready(fn(r))
+    times.append(time.perf_counter() - t)
+  return first, times
+
+
+def _synthetic_split(grid: int, sequences: int, seed: int):
+  """A device-resident split of perturbed flat cloths (timing only)."""
+  import jax  # pylint: disable=g-import-not-at-top
+  from emdjax.data import dataset  # pylint: disable=g-import-not-at-top
+  gen = np.random.default_rng(seed)
+  flat = cloth.flat_vertices(SimConfig(grid=grid)).astype(np.float32)
+  vertices = flat + gen.normal(0, 0.05, (sequences, 4, grid * grid, 3)).astype(np.float32)
+  actions = gen.uniform(-1, 1, (sequences, 3, 6)).astype(np.float32)
+  hands = gen.integers(1, 3, (sequences, 3)).astype(np.int32)
+  return jax.device_put(dataset.Split(vertices, actions, hands))
+
+
+def train_task() -> list[dict]:
+  """Train steps/s (sampling from a device-resident split inside the jitted scan) and
+  batch-sampling time alone; the paper-scale schedule's projected wall time."""
+  import jax  # pylint: disable=g-import-not-at-top
+  from emdjax import configs  # pylint: disable=g-import-not-at-top
+  from emdjax.data import augment, voxel  # pylint: disable=g-import-not-at-top
+  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
+  e = configs.experiment(_CONFIG.value)
+  rows = []
+  for grid in map(int, _GRID.value):
+    vc = dataclasses.replace(e.voxel, subdivide=voxel.subdivision_for(
+        SimConfig(grid=grid).spacing, e.voxel))
+    ac = data_config.AugmentConfig(batch_size=_BATCH.value)
+    split = _synthetic_split(grid, 2000, _SEED.value)
+    sample = jax.jit(augment.sample_batch, static_argnums=(2, 3))
+    key = jax.random.key(_SEED.value)
+    first_s, times_s = _timed(lambda r: sample(jax.random.fold_in(key, r), split, vc, ac),
+                              max(_REPEATS.value, 20))
+    for k in map(int, _STEPS_PER_CALL.value):
+      run = trainer.make_train_steps(e.model, e.train,
+                                     lambda d, kk: augment.sample_batch(kk, d, vc, ac), k)
+      state = [trainer.init_state(e.model, e.train)]
+
+      def call(_):
+        state[0], losses = run(state[0], split)
+        return losses
+
+      first, times = _timed(call, _REPEATS.value)
+      per_step = float(np.median(times)) / k
+      row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
+             "steps_per_call": k, "first_call_s": first, "steps_per_s": 1.0 / per_step,
+             "paper_schedule_min": _PAPER_STEPS * per_step / 60,
+             "sample_batch_ms": 1e3 * float(np.median(times_s)),
+             "device": jax.devices()[0].device_kind, **_peak_memory()}
+      rows.append(row)
+      print(json.dumps(row), flush=True)
+  return rows
+
+
+def plan_task() -> list[dict]:
+  """Plan latency per length (one task) and plan_batch throughput, with FLOP counts."""
+  import jax  # pylint: disable=g-import-not-at-top
+  from emdjax import configs, rng  # pylint: disable=g-import-not-at-top
+  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
+  from emdjax.plan import planner  # pylint: disable=g-import-not-at-top
+  if _WORKDIR.value:
+    from emdjax.eval import runs  # pylint: disable=g-import-not-at-top
+    e, params, _ = runs.load_run(_WORKDIR.value)
+  else:
+    e = configs.experiment(_CONFIG.value)
+    params = emd.init(rng.stream(_SEED.value, "init"), e.model)
+  pc = dataclasses.replace(e.plan, mode=_MODE.value or e.plan.mode)
+  model = emd.make_model(e.model)
+  gen = np.random.default_rng(_SEED.value)
+  shape = tuple(e.model.voxel_shape)
+  vox = lambda *b: (gen.uniform(size=b + shape) > 0.93).astype(np.float32)
+  key = rng.stream(_SEED.value, "plan")
+  rows = []
+  for n in map(int, _PLAN_LENGTHS.value):
+    flops = planner.plan_flops(e.model, n, pc)
+    start, goal = jax.device_put(vox()), jax.device_put(vox())
+    first, times = _timed(lambda r: planner.plan(model, params, start, goal, n,
+                                                 jax.random.fold_in(key, r), pc).plan,
+                          max(_REPEATS.value, 20))
+    iters = int(planner.plan(model, params, start, goal, n, key, pc).iterations)
+    lat = float(np.median(times))
+    rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "n": n, "tasks": 1,
+                 "first_call_s": first, "latency_ms": 1e3 * lat,
+                 "latency_std_ms": 1e3 * float(np.std(times)), "iterations": iters,
+                 "gflop_per_plan_max": flops.max_total / 1e9,
+                 "achieved_tflops": flops.max_total / lat / 1e12 * iters / pc.max_iterations,
+                 "device": jax.devices()[0].device_kind})
+    print(json.dumps(rows[-1]), flush=True)
+    for b in map(int, _PLAN_BATCH.value):
+      starts, goals = jax.device_put(vox(b)), jax.device_put(vox(b))
+      first, times = _timed(lambda r: planner.plan_batch(
+          model, params, starts, goals, n, jax.random.split(jax.random.fold_in(key, r), b),
+          pc).plan, _REPEATS.value)
+      wall = float(np.median(times))
+      rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode, "n": n,
+                   "tasks": b, "first_call_s": first, "plans_per_s": b / wall,
+                   "gflop_per_plan_max": flops.max_total / 1e9,
+                   "achieved_tflops": b * flops.max_total / wall / 1e12,
+                   "device": jax.devices()[0].device_kind})
+      print(json.dumps(rows[-1]), flush=True)
+  return rows
+
+
 def _table(rows: list[dict]) -> str:
-  cols = ["backend", "grid", "worlds", "timestep", "steps_per_world", "world_steps_per_s",
-          "vertex_steps_per_s", "first_call_s", "overflow", "diverged"]
+  cols = [c for c in rows[0] if not isinstance(rows[0][c], dict)] if rows else []
   lines = [" | ".join(cols), " | ".join("---" for _ in cols)]
   for r in rows:
-    lines.append(" | ".join(f"{r[c]:.4g}" if isinstance(r[c], float) else str(r[c])
+    lines.append(" | ".join(f"{r.get(c):.4g}" if isinstance(r.get(c), float) else str(r.get(c))
                             for c in cols))
   return "\n".join(lines)
 
 
-TASKS = {"sim": sim_task}
+TASKS = {"sim": sim_task, "train": train_task, "plan": plan_task}
+
 
 
 def main(argv):
