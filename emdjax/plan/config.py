@@ -23,15 +23,26 @@ class PlanConfig:
   # Random initial plans follow the data's action distribution.
   grasp_range: float = 0.7  # grasp points uniform in [-r, r]^2
   max_displacement: float = 1.4  # displacement uniform in [-d, d]^2
+  # Each initial manipulation is one-handed (g2 = g1, the dataset's encoding) with this
+  # probability, as in the data (paper, Data Generation: equal probability).
+  one_hand_prob: float = 0.5
   length_penalty: float = 0.0  # per-step penalty of plan_auto
+  # Iterations per while-loop trip (the stop test runs once per trip). Results do not
+  # depend on it; on a GPU larger values save the per-trip device->host round trip.
+  check_every: int = 1
 
   def __post_init__(self):
     v.one_of(self, "mode", ("latent", "voxel"))
-    for f in ("num_instances", "max_iterations", "patience"):
+    for f in ("num_instances", "max_iterations", "patience", "check_every"):
       v.integer_at_least(self, f, 1)
     v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",
                "grasp_range", "max_displacement")
     v.non_negative(self, "length_penalty")
+    v.in_range(self, "one_hand_prob", 0.0, 1.0)
+    if self.eta_plus < 1:
+      raise ValueError(f"PlanConfig.eta_plus must be >= 1, got {self.eta_plus}")
+    if self.eta_minus >= 1:
+      raise ValueError(f"PlanConfig.eta_minus must be < 1, got {self.eta_minus}")
     if self.step_min > self.step_max:
       raise ValueError(f"PlanConfig.step_min ({self.step_min}) exceeds PlanConfig.step_max "
                        f"({self.step_max})")

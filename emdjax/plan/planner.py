@@ -1,0 +1,694 @@
+"""Plan generation (paper, Algorithm 1): iRprop- on the actions through E M^n [D].
+
+A plan is ``actions [n, 6]``, each ``(g1x, g1y, g2x, g2y, dx, dy)`` in the frame of the
+state it is applied to (a one-handed manipulation has ``g2 == g1``). For start voxels
+``s_a`` and goal voxels ``s_b`` the planner minimises, over the actions,
+
+  latent mode (Figure 4B, default):  mean((M^n(E(s_a), m) - E(s_b))^2)
+  voxel mode  (Figure 4A, the paper's * rows):  mean((D(M^n(E(s_a), m)) - s_b)^2)
+
+with ``num_instances`` independent searches started from random plans, run side by
+side (``vmap``) for at most ``max_iterations`` iterations of iRprop- in one
+``lax.while_loop``, stopped once every instance has gone ``patience`` iterations
+without improving its best loss. Each instance keeps the best plan it has evaluated;
+the result is the best of those.
+
+Design decisions (see also notes/plan_notes.md):
+
+- Each instance's best loss starts at ``+inf``, not the paper's 1.0. With tanh
+  latents the latent MSE can reach 4, and a start of 1.0 would leave an instance
+  whose plans all score above 1 with no recorded plan; with ``+inf`` the first
+  evaluated plan is always recorded, so the returned plan is always one that was
+  evaluated and its reported loss is its true loss. For voxel MSE of outputs in
+  [0, 1] against binary goals both choices agree except at iteration 0.
+- One iteration evaluates loss and gradient of the current plans once
+  (``value_and_grad``), updates best/stagnation, then moves the plans: so
+  ``iterations`` counts loss evaluations, and a model whose loss cannot improve
+  stops after ``patience + 1`` iterations.
+- ``losses[i, t]`` is instance ``i``'s loss at iteration ``t``; iterations after the
+  stop are NaN (plots skip them; use ``np.nanmin``).
+- Initial plans follow the data's action distribution: grasp points uniform in
+  ``[-grasp_range, grasp_range]^2``, displacement uniform in
+  ``[-max_displacement, max_displacement]^2``, and each manipulation one-handed
+  (``g2 = g1``) with probability ``one_hand_prob``. The search itself moves every
+  coordinate freely and does not clip actions to these ranges (nor does the paper).
+- Static (recompile when changed): ``n``, the model, ``mode``, ``num_instances``,
+  ``max_iterations``, ``patience``, ``check_every``. Everything else in
+  ``PlanConfig`` is traced, so sweeping e.g. ``eta_plus`` does not recompile.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from emdjax.optim import irprop
+from emdjax.plan.config import PlanConfig
+
+ACTION_SIZE = 6
+
+
+class PlanResult(NamedTuple):
+  """The outcome of one plan search.
+
+  Attributes:
+    plan: [n, 6] the best plan found (lowest loss over all instances).
+    loss: [] its planning loss (latent or voxel MSE, per ``config.mode``).
+    predicted: voxels [X, Y, Z] float, ``D(M^n(E(start), plan))``.
+    losses: [I, max_iterations] each instance's loss per iteration; NaN after the
+      search stopped.
+    instance_plans: [I, n, 6] each instance's best plan.
+    instance_losses: [I] each instance's best loss.
+    iterations: [] int32, iterations run (loss evaluations per instance).
+  """
+
+  plan: jax.Array
+  loss: jax.Array
+  predicted: jax.Array
+  losses: jax.Array
+  instance_plans: jax.Array
+  instance_losses: jax.Array
+  iterations: jax.Array
+
+
+class AutoPlanResult(NamedTuple):
+  """The outcome of ``plan_auto``: the best plan over lengths 1..max_n.
+
+  Attributes:
+    length: [] int32, the chosen plan length ``k``.
+    plan: [max_n, 6]; rows ``>= k`` are NaN (execute ``plan[:k]``).
+    loss: [] the planning loss of the chosen plan.
+    score: [] ``loss + length_penalty * k``, the minimised quantity.
+    predicted: voxels [X, Y, Z], ``D(M^k(E(start), plan[:k]))``.
+    length_losses: [max_n] best loss found for each length 1..max_n.
+    length_plans: [max_n, max_n, 6] best plan of each length (NaN-padded rows).
+    losses: [max_n, I, max_iterations] per-iteration losses per length and
+      instance (NaN after the stop).
+    iterations: [] int32, iterations run.
+  """
+
+  length: jax.Array
+  plan: jax.Array
+  loss: jax.Array
+  score: jax.Array
+  predicted: jax.Array
+  length_losses: jax.Array
+  length_plans: jax.Array
+  losses: jax.Array
+  iterations: jax.Array
+
+
+class _Static(NamedTuple):
+  mode: str
+  max_iterations: int
+  patience: int
+  check_every: int
+
+
+def _static(config: PlanConfig) -> _Static:
+  return _Static(config.mode, config.max_iterations, config.patience, config.check_every)
+
+
+def _hyper(config: PlanConfig) -> dict[str, float]:
+  # Python floats are traced (weakly typed) jit arguments: changing them never recompiles.
+  return {f: float(getattr(config, f)) for f in (
+      "eta_plus", "eta_minus", "step_init", "step_min", "step_max", "grasp_range",
+      "max_displacement", "one_hand_prob", "length_penalty")}
+
+
+# ----------------------------------------------------------------------------- core
+
+
+def _draw_plans(key: jax.Array, n: int, num: int, hyper: dict) -> jax.Array:
+  k_g1, k_g2, k_d, k_hand = jax.random.split(key, 4)
+  r, d = hyper["grasp_range"], hyper["max_displacement"]
+  g1 = jax.random.uniform(k_g1, (num, n, 2), jnp.float32, -1.0, 1.0) * r
+  g2 = jax.random.uniform(k_g2, (num, n, 2), jnp.float32, -1.0, 1.0) * r
+  one_hand = jax.random.uniform(k_hand, (num, n, 1)) < hyper["one_hand_prob"]
+  g2 = jnp.where(one_hand, g1, g2)
+  disp = jax.random.uniform(k_d, (num, n, 2), jnp.float32, -1.0, 1.0) * d
+  return jnp.concatenate([g1, g2, disp], axis=-1)
+
+
+def _rollout(model, params, latent, actions, length=None):
+  """M applied along ``actions [n, 6]``; with ``length``, steps >= length are identity."""
+  for t in range(actions.shape[0]):
+    nxt = model.manipulate(params, latent, actions[t])
+    latent = nxt if length is None else jnp.where(t < length, nxt, latent)
+  return latent
+
+
+def _search(model, params, latent0, target, init_plans, lengths, hyper, static):
+  """The vmapped iRprop- search of Algorithm 1 from ``init_plans [I, n, 6]``.
+
+  ``lengths`` is None (every instance uses all n steps) or [I] int32 (instance i's
+  loss uses the latent after ``lengths[i]`` steps; later actions get zero gradient
+  and therefore never move).
+  """
+  num = init_plans.shape[0]
+  tx = irprop.scale_by_irprop_minus(
+      eta_plus=hyper["eta_plus"], eta_minus=hyper["eta_minus"],
+      step_init=hyper["step_init"], step_min=hyper["step_min"],
+      step_max=hyper["step_max"])
+
+  def objective(actions, length):
+    latent = _rollout(model, params, latent0, actions, length)
+    if static.mode == "latent":
+      return jnp.mean(jnp.square(latent - target))
+    return jnp.mean(jnp.square(model.decode(params, latent) - target))
+
+  value_and_grad = jax.vmap(jax.value_and_grad(objective),
+                            in_axes=(0, None if lengths is None else 0))
+
+  class Carry(NamedTuple):
+    it: jax.Array
+    plans: jax.Array
+    opt_state: Any
+    best_loss: jax.Array
+    best_plans: jax.Array
+    stagnant: jax.Array
+    losses: jax.Array
+
+  def active(c: Carry):
+    return (c.it < static.max_iterations) & jnp.any(c.stagnant < static.patience)
+
+  def iteration(c: Carry):
+    loss, grad = value_and_grad(c.plans, lengths)
+    loss = loss.astype(jnp.float32)
+    improved = loss < c.best_loss  # False for NaN: a diverged instance just stagnates
+    updates, opt_state = tx.update(grad, c.opt_state)
+    return Carry(
+        it=c.it + 1,
+        plans=c.plans + updates,
+        opt_state=opt_state,
+        best_loss=jnp.where(improved, loss, c.best_loss),
+        best_plans=jnp.where(improved[:, None, None], c.plans, c.best_plans),
+        stagnant=jnp.where(improved, 0, c.stagnant + 1),
+        losses=jax.lax.dynamic_update_index_in_dim(c.losses, loss, c.it, axis=1))
+
+  def body(c: Carry):
+    # check_every iterations per loop trip: every trip evaluates the stop condition on
+    # the device and hands it to the host, so fewer trips save that latency; an
+    # iteration after the stop within a trip is computed but discarded, so results do
+    # not depend on check_every.
+    c = iteration(c)
+    for _ in range(static.check_every - 1):
+      on = active(c)
+      c = jax.tree.map(functools.partial(jnp.where, on), iteration(c), c)
+    return c
+
+  init = Carry(
+      it=jnp.zeros((), jnp.int32),
+      plans=init_plans,
+      opt_state=tx.init(init_plans),
+      best_loss=jnp.full((num,), jnp.inf, jnp.float32),
+      best_plans=init_plans,
+      stagnant=jnp.zeros((num,), jnp.int32),
+      losses=jnp.full((num, static.max_iterations), jnp.nan, jnp.float32))
+  out = jax.lax.while_loop(active, body, init)
+  return out.best_plans, out.best_loss, out.losses, out.it
+
+
+def _targets(model, params, start, goal, mode):
+  latent0 = model.encode(params, start)
+  target = model.encode(params, goal) if mode == "latent" else goal
+  return latent0, target
+
+
+def _plan_impl(model, params, start, goal, key, init_plans, hyper, n, num, static):
+  latent0, target = _targets(model, params, start, goal, static.mode)
+  if init_plans is None:
+    init_plans = _draw_plans(key, n, num, hyper)
+  best_plans, best_loss, losses, it = _search(
+      model, params, latent0, target, init_plans, None, hyper, static)
+  best = jnp.argmin(best_loss)
+  plan = best_plans[best]
+  predicted = model.decode(params, _rollout(model, params, latent0, plan))
+  return PlanResult(plan=plan, loss=best_loss[best], predicted=predicted, losses=losses,
+                    instance_plans=best_plans, instance_losses=best_loss, iterations=it)
+
+
+_plan_jit = jax.jit(_plan_impl, static_argnames=("model", "n", "num", "static"))
+
+
+@functools.partial(jax.jit, static_argnames=("model", "n", "num", "static"))
+def _plan_batch_jit(model, params, starts, goals, keys, hyper, n, num, static):
+  def one(start, goal, key):
+    return _plan_impl(model, params, start, goal, key, None, hyper, n, num, static)
+  return jax.vmap(one)(starts, goals, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "max_n", "num", "static"))
+def _plan_auto_jit(model, params, start, goal, key, hyper, max_n, num, static):
+  latent0, target = _targets(model, params, start, goal, static.mode)
+  keys = jax.random.split(key, max_n)
+  init = jax.vmap(lambda k: _draw_plans(k, max_n, num, hyper))(keys)  # [max_n, I, max_n, 6]
+  lengths = jnp.repeat(jnp.arange(1, max_n + 1, dtype=jnp.int32), num)
+  best_plans, best_loss, losses, it = _search(
+      model, params, latent0, target, init.reshape(max_n * num, max_n, ACTION_SIZE),
+      lengths, hyper, static)
+  best_plans = best_plans.reshape(max_n, num, max_n, ACTION_SIZE)
+  best_loss = best_loss.reshape(max_n, num)
+  pick = jnp.argmin(best_loss, axis=1)  # best instance per length
+  length_plans = jnp.take_along_axis(best_plans, pick[:, None, None, None], axis=1)[:, 0]
+  length_losses = jnp.take_along_axis(best_loss, pick[:, None], axis=1)[:, 0]
+  steps = jnp.arange(1, max_n + 1, dtype=jnp.int32)
+  scores = length_losses + hyper["length_penalty"] * steps
+  k = jnp.argmin(scores)
+  length = steps[k]
+  plan = length_plans[k]
+  predicted = model.decode(params, _rollout(model, params, latent0, plan, length))
+  pad = jnp.arange(max_n)[None, :, None] >= steps[:, None, None]
+  length_plans = jnp.where(pad, jnp.nan, length_plans)
+  return AutoPlanResult(
+      length=length, plan=length_plans[k], loss=length_losses[k], score=scores[k],
+      predicted=predicted, length_losses=length_losses, length_plans=length_plans,
+      losses=losses.reshape(max_n, num, -1), iterations=it)
+
+
+@functools.partial(jax.jit, static_argnames=("model",))
+def _predict_jit(model, params, start, actions):
+  latent = model.encode(params, start)
+  out = []
+  for t in range(actions.shape[0]):
+    latent = model.manipulate(params, latent, actions[t])
+    out.append(model.decode(params, latent))
+  return jnp.stack(out)
+
+
+# ------------------------------------------------------------------------ validation
+
+
+def _is_concrete(x) -> bool:
+  return not isinstance(x, jax.core.Tracer)
+
+
+def _spec(x, name: str) -> jax.ShapeDtypeStruct:
+  if not (hasattr(x, "shape") and hasattr(x, "dtype")):
+    try:
+      x = np.asarray(x)
+    except Exception as e:  # noqa: BLE001 - any failure means "not an array"
+      raise ValueError(f"{name} must be an array, got {type(x).__name__}") from e
+  return jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype))
+
+
+def _check_voxels(x, name: str, batched: bool) -> jax.ShapeDtypeStruct:
+  spec = _spec(x, name)
+  rank = 4 if batched else 3
+  what = "[B, X, Y, Z]" if batched else "[X, Y, Z]"
+  if len(spec.shape) != rank:
+    raise ValueError(f"{name} must be voxels {what}, got shape {spec.shape}")
+  dt = spec.dtype
+  if not (dt == np.bool_ or np.issubdtype(dt, np.integer) or np.issubdtype(dt, np.floating)):
+    raise ValueError(f"{name} must have a boolean, integer or real floating dtype "
+                     f"(binary voxels), got {dt}")
+  if _is_concrete(x) and not bool(np.isfinite(np.asarray(x, np.float32)).all()):
+    raise ValueError(f"{name} contains non-finite values (NaN or inf)")
+  return spec
+
+
+def _as_voxels(x) -> jax.Array:
+  x = jnp.asarray(x)
+  return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
+
+
+def _check_n(n, name: str = "n") -> int:
+  if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+    raise ValueError(f"{name} must be an integer >= 1 (it is static), got {n!r}")
+  return int(n)
+
+
+def _check_config(config) -> PlanConfig:
+  if not isinstance(config, PlanConfig):
+    raise ValueError(f"config must be a PlanConfig, got {type(config).__name__}")
+  return config
+
+
+def _check_key(key, batch: int | None):
+  try:
+    key = jnp.asarray(key)
+  except Exception as e:  # noqa: BLE001
+    raise ValueError(f"key{'s' if batch else ''} must be a JAX PRNG key, "
+                     f"got {type(key).__name__}") from e
+  name = "keys" if batch is not None else "key"
+  lead = () if batch is None else (batch,)
+  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+    ok = key.shape == lead
+  else:
+    ok = key.dtype == jnp.uint32 and key.shape == lead + (2,)
+  if not ok:
+    raise ValueError(f"{name} must be a PRNG key of shape {lead} (jax.random.key) or a "
+                     f"uint32 array of shape {lead + (2,)} (jax.random.PRNGKey), got "
+                     f"{key.dtype} of shape {key.shape}")
+  return key
+
+
+def _check_model(model) -> None:
+  for f in ("encode", "manipulate", "decode"):
+    if not callable(getattr(model, f, None)):
+      raise ValueError(f"model must have callable encode, manipulate and decode (an "
+                       f"emdjax.model.emd.Model), got {type(model).__name__} without {f!r}")
+  try:
+    hash(model)
+  except TypeError as e:
+    raise ValueError("model must be hashable (a NamedTuple of functions); it is a static "
+                     "argument of the jitted planner") from e
+
+
+@functools.lru_cache(maxsize=256)
+def _model_signature(model, treedef, leaves, voxels):
+  """Shapes of E, M, D on these input shapes; raises ValueError on a mismatch."""
+  params = treedef.unflatten([jax.ShapeDtypeStruct(s, d) for s, d in leaves])
+  start = jax.ShapeDtypeStruct(*voxels)
+  try:
+    latent = jax.eval_shape(model.encode, params, start)
+  except Exception as e:  # noqa: BLE001 - re-raised with the arguments named
+    raise ValueError(
+        f"model.encode failed on start voxels of shape {start.shape} ({start.dtype}): "
+        f"either start/goal do not have the model's voxel shape or params come from "
+        f"another model configuration. {type(e).__name__}: {e}") from e
+  action = jax.ShapeDtypeStruct((ACTION_SIZE,), jnp.float32)
+  try:
+    nxt = jax.eval_shape(model.manipulate, params, latent, action)
+  except Exception as e:  # noqa: BLE001
+    raise ValueError(f"params do not match the model: model.manipulate failed on a latent "
+                     f"of shape {latent.shape} and an action [6]. {type(e).__name__}: "
+                     f"{e}") from e
+  if getattr(nxt, "shape", None) != latent.shape:
+    raise ValueError(f"params do not match the model: model.manipulate maps a latent of "
+                     f"shape {latent.shape} to {getattr(nxt, 'shape', nxt)}")
+  try:
+    out = jax.eval_shape(model.decode, params, latent)
+  except Exception as e:  # noqa: BLE001
+    raise ValueError(f"params do not match the model: model.decode failed on a latent of "
+                     f"shape {latent.shape}. {type(e).__name__}: {e}") from e
+  if getattr(out, "shape", None) != start.shape:
+    raise ValueError(f"start/goal have shape {start.shape} but the model's voxels (decoder "
+                     f"output) have shape {getattr(out, 'shape', out)}")
+  return latent.shape
+
+
+def _check_params(model, params, voxels: jax.ShapeDtypeStruct) -> None:
+  leaves, treedef = jax.tree.flatten(params)
+  specs = []
+  for leaf in leaves:
+    s = _spec(leaf, "params leaf")
+    specs.append((s.shape, s.dtype))
+  _model_signature(model, treedef, tuple(specs), (voxels.shape, _as_float(voxels.dtype)))
+
+
+def _as_float(dtype) -> np.dtype:
+  return np.dtype(dtype) if np.issubdtype(dtype, np.floating) else np.dtype(np.float32)
+
+
+def _check_task(model, params, start, goal, config, batched: bool = False):
+  _check_config(config)
+  _check_model(model)
+  s = _check_voxels(start, "starts" if batched else "start", batched)
+  g = _check_voxels(goal, "goals" if batched else "goal", batched)
+  if s.shape != g.shape:
+    raise ValueError(f"{'goals' if batched else 'goal'} has shape {g.shape} but "
+                     f"{'starts' if batched else 'start'} has shape {s.shape}")
+  one = jax.ShapeDtypeStruct(s.shape[1:] if batched else s.shape, s.dtype)
+  _check_params(model, params, one)
+  return s
+
+
+# ------------------------------------------------------------------------ public API
+
+
+def initial_plans(key: jax.Array, n: int, config: PlanConfig = PlanConfig()) -> jax.Array:
+  """Random initial plans from the data's action distribution.
+
+  Args:
+    key: PRNG key.
+    n: plan length (>= 1).
+    config: ``grasp_range``, ``max_displacement``, ``one_hand_prob`` and
+      ``num_instances`` are used.
+
+  Returns:
+    [num_instances, n, 6] float32 plans: ``g1, g2 ~ U[-r, r]^2`` (``g2 = g1`` with
+    probability ``one_hand_prob``), ``d ~ U[-d_max, d_max]^2``.
+  """
+  n = _check_n(n)
+  _check_config(config)
+  key = _check_key(key, None)
+  return _draw_plans(key, n, config.num_instances, _hyper(config))
+
+
+def plan(model, params, start_voxels: jax.typing.ArrayLike,
+         goal_voxels: jax.typing.ArrayLike, n: int, key: jax.Array,
+         config: PlanConfig = PlanConfig(), *,
+         init_plans: jax.typing.ArrayLike | None = None) -> PlanResult:
+  """An n-step plan from ``start_voxels`` to ``goal_voxels`` (Algorithm 1).
+
+  One jitted program (compiled once per model, ``n``, instance count and the static
+  config fields). Callable inside a user's ``jax.jit``: shapes are checked while
+  tracing, but the non-finite check on the voxel values only runs when they are
+  concrete (eager calls), never under a trace.
+
+  Args:
+    model: an ``emdjax.model.emd.Model`` (``encode``, ``manipulate``, ``decode``
+      with their config bound); static, so it must be hashable.
+    params: the model's parameter pytree.
+    start_voxels: [X, Y, Z] current state (binary; bool/int/float).
+    goal_voxels: [X, Y, Z] goal state.
+    n: plan length, a Python int >= 1 (static).
+    key: PRNG key for the initial plans (unused when ``init_plans`` is given).
+    config: search settings.
+    init_plans: optional [I, n, 6] initial plans replacing the random draw (e.g. a
+      warm start from a previous plan); I then overrides ``config.num_instances``.
+
+  Returns:
+    ``PlanResult``: best ``plan [n, 6]``, its ``loss``, ``predicted`` voxels, the
+    per-iteration ``losses [I, max_iterations]`` (NaN after the stop), every
+    instance's best plan and loss, and the number of ``iterations`` run.
+
+  Raises:
+    ValueError: naming the bad argument, for voxels of the wrong rank, shape (vs.
+      each other and vs. the model's decoder output) or dtype, non-finite concrete
+      voxels, ``n < 1``, a bad key, a params pytree that does not fit the model, or
+      bad ``init_plans``.
+  """
+  n = _check_n(n)
+  _check_task(model, params, start_voxels, goal_voxels, config)
+  key = _check_key(key, None)
+  num = config.num_instances
+  if init_plans is not None:
+    spec = _spec(init_plans, "init_plans")
+    if len(spec.shape) != 3 or spec.shape[1:] != (n, ACTION_SIZE) or spec.shape[0] < 1:
+      raise ValueError(f"init_plans must have shape [I, n={n}, 6], got {spec.shape}")
+    if not np.issubdtype(spec.dtype, np.floating):
+      raise ValueError(f"init_plans must be floating, got {spec.dtype}")
+    if _is_concrete(init_plans) and not bool(np.isfinite(np.asarray(init_plans)).all()):
+      raise ValueError("init_plans contains non-finite values (NaN or inf)")
+    init_plans = jnp.asarray(init_plans, jnp.float32)
+    num = spec.shape[0]
+  return _plan_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels), key,
+                   init_plans, _hyper(config), n=n, num=num, static=_static(config))
+
+
+def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
+               goal_voxels: jax.typing.ArrayLike, n: int, keys: jax.Array,
+               config: PlanConfig = PlanConfig()) -> PlanResult:
+  """``plan`` for B tasks in one jitted call (``jit(vmap(plan))``).
+
+  Args:
+    model, params, n, config: as in ``plan``.
+    start_voxels: [B, X, Y, Z].
+    goal_voxels: [B, X, Y, Z].
+    keys: [B] PRNG keys (or [B, 2] uint32 raw keys), one per task.
+
+  Returns:
+    ``PlanResult`` with a leading batch axis B on every field. Every task keeps its
+    own early stop (``iterations[b]``), but the batch runs until the last task stops.
+
+  Raises:
+    ValueError: as ``plan`` (argument names ``starts``, ``goals``, ``keys``).
+  """
+  n = _check_n(n)
+  s = _check_task(model, params, start_voxels, goal_voxels, config, batched=True)
+  keys = _check_key(keys, s.shape[0])
+  return _plan_batch_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
+                         keys, _hyper(config), n=n, num=config.num_instances,
+                         static=_static(config))
+
+
+def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
+              goal_voxels: jax.typing.ArrayLike, max_n: int, key: jax.Array,
+              config: PlanConfig = PlanConfig()) -> AutoPlanResult:
+  """A plan of unknown length: searches lengths 1..max_n at once (paper, Future Work).
+
+  Runs ``num_instances`` searches for every length ``k`` side by side in one
+  ``while_loop`` (all as ``max_n``-step plans whose loss reads the latent after
+  ``k`` steps, so unused actions get zero gradient and never move), and picks
+
+    k* = argmin_k  best_loss_k + config.length_penalty * k
+
+  ``length_penalty`` is in the units of the planning loss (latent or voxel MSE).
+  The search stops once every instance of every length is stagnant. Costs about
+  ``max_n`` times a single ``max_n``-step search.
+
+  Args:
+    model, params, start_voxels, goal_voxels, key, config: as in ``plan``.
+    max_n: the longest plan considered (static, >= 1).
+
+  Returns:
+    ``AutoPlanResult``; execute ``result.plan[:result.length]``.
+  """
+  max_n = _check_n(max_n, "max_n")
+  _check_task(model, params, start_voxels, goal_voxels, config)
+  key = _check_key(key, None)
+  return _plan_auto_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
+                        key, _hyper(config), max_n=max_n, num=config.num_instances,
+                        static=_static(config))
+
+
+def predict(model, params, start_voxels: jax.typing.ArrayLike,
+            actions: jax.typing.ArrayLike) -> jax.Array:
+  """The model's expected states along a plan: ``D(M^t(E(start), actions[:t]))``.
+
+  Args:
+    model, params: as in ``plan``.
+    start_voxels: [X, Y, Z].
+    actions: [n, 6].
+
+  Returns:
+    [n, X, Y, Z] float voxels, entry ``t`` the predicted state after step ``t + 1``.
+  """
+  _check_model(model)
+  s = _check_voxels(start_voxels, "start", False)
+  a = _spec(actions, "actions")
+  if len(a.shape) != 2 or a.shape[1] != ACTION_SIZE or a.shape[0] < 1:
+    raise ValueError(f"actions must have shape [n, 6] with n >= 1, got {a.shape}")
+  _check_params(model, params, s)
+  return _predict_jit(model, params, _as_voxels(start_voxels),
+                      jnp.asarray(actions, jnp.float32))
+
+
+# ----------------------------------------------------------------------------- FLOPs
+
+
+class PlanFlops(NamedTuple):
+  """FLOPs (multiply-add = 2) of one plan search, from ``plan_flops``.
+
+  Attributes:
+    per_iteration: one iteration, all instances: loss forward plus the backward
+      pass for the action gradient (input gradients only; no weight gradients).
+    setup: encoding start (and goal, latent mode) plus the final
+      ``D(M^n(E(start), plan))``.
+    max_total: ``setup + max_iterations * per_iteration``.
+  """
+
+  per_iteration: int
+  setup: int
+  max_total: int
+
+
+def manipulator_sizes(model_config) -> list[tuple[int, int]]:
+  """(fan_in, fan_out) of M's dense layers as Table 1 describes them.
+
+  ``m_layers`` counts layers as Table 1 does (input and output included), so M has
+  ``m_layers - 1`` weight layers: the first maps ``[latent, action]`` (L + 6) to the
+  hidden width 2L (state section + free section), the middle ones map
+  ``[hidden, action]`` (2L + 6; 2L without ``action_every_layer``) to 2L, the last
+  maps it to L. For C4: 518 -> 1024, 7 x (1030 -> 1024), 1030 -> 512.
+  """
+  lat, act = model_config.latent_size, model_config.action_size
+  k = model_config.m_layers - 1
+  mid_in = 2 * lat + (act if model_config.action_every_layer else 0)
+  sizes = []
+  for i in range(k):
+    fan_in = lat + act if i == 0 else mid_in
+    fan_out = lat if i == k - 1 else 2 * lat
+    sizes.append((fan_in, fan_out))
+  return sizes
+
+
+def conv_flops(model_config) -> tuple[int, int]:
+  """Forward FLOPs of E and of D for one state, from the ``ModelConfig``.
+
+  E: 3x3x3 'SAME' convolutions, stride 2x2x1 then 2x2x2 (Table 1), each
+  ``2 * 27 * c_in * c_out * output_voxels``. D mirrors E layer by layer. With
+  ``upsample="transpose"`` a layer is counted as the convolution it transposes
+  (``2 * 27 * c_in * c_out * input_voxels``: the inserted zeros are not work); with
+  ``"resize"`` (repeat, then a stride-1 convolution) it costs
+  ``2 * 27 * c_in * c_out * output_voxels``.
+  """
+  shapes = [tuple(model_config.voxel_shape)]
+  for i in range(len(model_config.features)):
+    stride = (2, 2, 1) if i == 0 else (2, 2, 2)
+    shapes.append(tuple(math.ceil(s / st) for s, st in zip(shapes[-1], stride)))
+  resize = getattr(model_config, "upsample", "transpose") == "resize"
+  channels = (1,) + tuple(model_config.features)
+  enc = dec = 0
+  for i in range(len(model_config.features)):
+    macs = 27 * channels[i] * channels[i + 1]
+    enc += 2 * macs * math.prod(shapes[i + 1])
+    dec += 2 * macs * math.prod(shapes[i] if resize else shapes[i + 1])
+  return enc, dec
+
+
+def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
+               encoder_flops: int | None = None,
+               decoder_flops: int | None = None) -> PlanFlops:
+  """FLOPs of one plan search.
+
+  With ``S = sum_l fan_in_l * fan_out_l`` over M's dense layers, ``I`` instances,
+  ``E``/``D`` the forward FLOPs of encoder/decoder for one state:
+
+    latent mode:  per_iteration = I * n * (2S + 2S)            (forward + input grads)
+                  setup = 2 E + n * 2S + D
+    voxel mode:   per_iteration = I * (n * 4S + 2 D)
+                  setup = E + n * 2S + D
+
+  Elementwise work (tanh, discretization, losses, iRprop-) is left out (< 1%). C4,
+  n = 3, I = 10: S = 8,440,832, so a latent-mode iteration is 1.013 GFLOP and 100
+  iterations 101 GFLOP.
+
+  Args:
+    model: a ``ModelConfig`` or a sequence of M's dense ``(fan_in, fan_out)``.
+    n: plan length.
+    config: ``mode``, ``num_instances`` and ``max_iterations`` are used.
+    encoder_flops, decoder_flops: forward FLOPs of E and D for one state; computed
+      by ``conv_flops`` when ``model`` is a ``ModelConfig`` and not given.
+
+  Returns:
+    ``PlanFlops``.
+  """
+  n = _check_n(n)
+  _check_config(config)
+  if hasattr(model, "m_layers"):
+    sizes = manipulator_sizes(model)
+    enc, dec = conv_flops(model)
+    encoder_flops = enc if encoder_flops is None else encoder_flops
+    decoder_flops = dec if decoder_flops is None else decoder_flops
+  else:
+    sizes = [(int(a), int(b)) for a, b in model]
+  encoder_flops = 0 if encoder_flops is None else int(encoder_flops)
+  if decoder_flops is None:
+    if config.mode == "voxel":
+      raise ValueError("decoder_flops is required in voxel mode when model is a list of "
+                       "dense sizes")
+    decoder_flops = 0
+  s = sum(a * b for a, b in sizes)
+  i = config.num_instances
+  if config.mode == "latent":
+    per_it = i * n * 4 * s
+    setup = 2 * encoder_flops + n * 2 * s + decoder_flops
+  else:
+    per_it = i * (n * 4 * s + 2 * decoder_flops)
+    setup = encoder_flops + n * 2 * s + decoder_flops
+  return PlanFlops(per_iteration=per_it, setup=setup,
+                   max_total=setup + config.max_iterations * per_it)
+
+
+__all__ = [
+    "AutoPlanResult", "PlanFlops", "PlanResult", "conv_flops", "initial_plans",
+    "manipulator_sizes", "plan", "plan_auto", "plan_batch", "plan_flops", "predict",
+]

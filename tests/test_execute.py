@@ -1,0 +1,147 @@
+"""Closed- and open-loop execution against a toy simulator whose toy model is exact."""
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from emdjax.plan import execute
+from emdjax.plan import planner
+from emdjax.plan.config import PlanConfig
+
+VOX = (32, 32, 16)
+CENTRES = -1.0 + (np.arange(32) + 0.5) / 16.0  # voxel centres in x and y, metres
+HALF = 0.3  # half side of the toy cloth
+
+
+class ToyModel(NamedTuple):
+  encode: Callable
+  manipulate: Callable
+  decode: Callable
+
+
+def _cloth(cx=0.0, cy=0.0):
+  """A flat square vertex cloud (13 x 13, 5 cm spacing) at height 3 cm."""
+  g = np.linspace(-HALF, HALF, 13)
+  x, y = np.meshgrid(g + cx, g + cy, indexing="ij")
+  return np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.03)], axis=1).astype(np.float32)
+
+
+def _observe(vertices):
+  """Binary occupancy on the 2 x 2 x 0.25 m viewport with periodic x, y."""
+  v = np.asarray(vertices)
+  ix = np.floor((v[:, 0] + 1.0) * 16.0).astype(int) % 32
+  iy = np.floor((v[:, 1] + 1.0) * 16.0).astype(int) % 32
+  iz = np.clip(np.floor(v[:, 2] / 0.25 * 16.0).astype(int), 0, 15)
+  voxels = np.zeros(VOX, np.float32)
+  voxels[ix, iy, iz] = 1.0
+  return voxels
+
+
+def _step(vertices, action):
+  """Rigid translation by the displacement (dx, dy)."""
+  return vertices + np.array([action[4], action[5], 0.0], np.float32)
+
+
+def _encode(params, voxels):
+  # The cloth's position: circular mean of occupied voxel centres per axis (exact up to
+  # the voxel grid for this symmetric cloth).
+  del params
+  angles = jnp.pi * jnp.asarray(CENTRES, jnp.float32)
+  mx, my = voxels.sum(axis=(1, 2)), voxels.sum(axis=(0, 2))
+  cx = jnp.arctan2(mx @ jnp.sin(angles), mx @ jnp.cos(angles)) / jnp.pi
+  cy = jnp.arctan2(my @ jnp.sin(angles), my @ jnp.cos(angles)) / jnp.pi
+  return jnp.stack([cx, cy])
+
+
+def _manipulate(params, latent, action):
+  return latent + params["gain"] * action[4:6]
+
+
+def _decode(params, latent):
+  del params
+  c = jnp.asarray(CENTRES, jnp.float32)
+  sx = jax.nn.sigmoid(60.0 * (HALF + 1 / 32 - jnp.abs(c - latent[0])))
+  sy = jax.nn.sigmoid(60.0 * (HALF + 1 / 32 - jnp.abs(c - latent[1])))
+  return jnp.zeros(VOX, jnp.float32).at[:, :, 1].set(jnp.outer(sx, sy))
+
+
+MODEL = ToyModel(_encode, _manipulate, _decode)
+PARAMS = {"gain": jnp.ones(())}
+CFG = PlanConfig(num_instances=4, max_iterations=60, patience=15)
+
+
+def _goal(*moves):
+  return _observe(_cloth(*np.sum(moves, axis=0)))
+
+
+def test_binary_error():
+  a = np.zeros(VOX, np.float32)
+  b = a.copy()
+  b[0, 0, 0] = 0.7  # rounds to 1
+  b[1, 0, 0] = 0.4  # rounds to 0
+  assert float(execute.binary_error(a, b)) == pytest.approx(1 / a.size)
+  with pytest.raises(ValueError, match="b has shape"):
+    execute.binary_error(a, b[:, :, :8])
+
+
+def test_closed_loop_end_to_end():
+  goal = _goal((0.5, -0.3), (-0.2, 0.45))
+  start = _cloth()
+  ex = execute.closed_loop(MODEL, PARAMS, start, goal, 2, jax.random.key(0), CFG,
+                           _step, _observe)
+  assert ex.vertices.shape == (3, start.shape[0], 3)
+  assert ex.actions.shape == (2, 6)
+  assert ex.predicted.shape == (2,) + VOX and ex.planned.shape == (2,) + VOX
+  assert ex.achieved.shape == (3,) + VOX
+  assert ex.errors.shape == (3,) and ex.plan_losses.shape == (2,)
+  np.testing.assert_array_equal(ex.vertices[0], start)
+  np.testing.assert_array_equal(ex.achieved[1], _observe(ex.vertices[1]))
+  assert ex.errors[0] > 0.005  # the goal is far from the start (~60 voxels differ)
+  assert ex.error == pytest.approx(float(ex.errors[-1]))
+  assert ex.error < 0.002  # within a voxel column of the goal (exact toy model)
+  np.testing.assert_allclose(ex.actions[:, 4:].sum(0), [0.3, 0.15], atol=0.07)
+  # The one-step prediction of the last step matches what was achieved.
+  assert float(execute.binary_error(ex.predicted[-1], ex.achieved[-1])) < 0.003
+
+
+def test_open_loop_end_to_end():
+  goal = _goal((0.4, 0.2), (0.3, -0.5))
+  ex = execute.open_loop(MODEL, PARAMS, _cloth(), goal, 2, jax.random.key(1), CFG,
+                         _step, _observe)
+  assert ex.actions.shape == (2, 6) and ex.predicted.shape == (2,) + VOX
+  assert ex.planned.shape == (1,) + VOX and ex.plan_losses.shape == (1,)
+  assert ex.errors[0] > 0.005 and ex.error < 0.002
+  np.testing.assert_allclose(ex.predicted[-1], ex.planned[0], atol=1e-5)
+
+
+def test_same_key_same_execution_and_no_recompile():
+  goal = _goal((0.2, 0.2), (0.1, -0.3))
+  a = execute.closed_loop(MODEL, PARAMS, _cloth(), goal, 2, jax.random.key(3), CFG,
+                          _step, _observe)
+  size = planner._plan_jit._cache_size()
+  b = execute.closed_loop(MODEL, PARAMS, _cloth(), goal, 2, jax.random.key(3), CFG,
+                          _step, _observe)
+  np.testing.assert_array_equal(a.actions, b.actions)
+  c = execute.closed_loop(MODEL, PARAMS, _cloth(0.1, 0.0), _goal((-0.3, 0.1)), 2,
+                          jax.random.key(4), CFG, _step, _observe)
+  assert c.actions.shape == (2, 6)
+  assert planner._plan_jit._cache_size() == size  # one program per remaining length
+
+
+def test_bad_inputs():
+  goal = _goal((0.1, 0.1))
+  with pytest.raises(ValueError, match="start_vertices must have shape"):
+    execute.closed_loop(MODEL, PARAMS, _cloth()[:, :2], goal, 1, jax.random.key(0), CFG,
+                        _step, _observe)
+  with pytest.raises(ValueError, match="n must be an integer"):
+    execute.open_loop(MODEL, PARAMS, _cloth(), goal, 0, jax.random.key(0), CFG,
+                      _step, _observe)
+  with pytest.raises(ValueError, match="observe returned voxels of shape"):
+    execute.closed_loop(MODEL, PARAMS, _cloth(), goal, 1, jax.random.key(0), CFG,
+                        _step, lambda v: _observe(v)[..., :8])
+  with pytest.raises(ValueError, match="step must be callable"):
+    execute.open_loop(MODEL, PARAMS, _cloth(), goal, 1, jax.random.key(0), CFG,
+                      None, _observe)

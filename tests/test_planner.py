@@ -1,0 +1,334 @@
+"""Tests of the iRprop- plan search on small hand-built differentiable models."""
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from emdjax.model.config import ModelConfig
+from emdjax.plan import planner
+from emdjax.plan.config import PlanConfig
+
+VOX = (32, 32, 16)
+L = 16  # toy latent size
+
+
+class ToyModel(NamedTuple):
+  encode: Callable
+  manipulate: Callable
+  decode: Callable
+
+
+def _encode(params, voxels):
+  # The latent is stored in the first L voxels: goals with a known latent are easy to build.
+  del params
+  return voxels.reshape(-1)[:L]
+
+
+def _manipulate(params, latent, action):
+  # M(c, a) = R c + tanh(A a): injective in a (A has full column rank), and for n = 2 the
+  # map (a1, a2) -> R^2 c + R f(a1) + f(a2) is injective too (16 equations, 12 unknowns).
+  return params["R"] @ latent + jnp.tanh(params["A"] @ action)
+
+
+def _decode(params, latent):
+  del params
+  return jnp.zeros(np.prod(VOX), latent.dtype).at[:L].set(latent).reshape(VOX)
+
+
+def _frozen(params, latent, action):
+  # Ignores the action: no plan can improve on the first one.
+  del action
+  return params["R"] @ latent
+
+
+MODEL = ToyModel(_encode, _manipulate, _decode)
+FROZEN = ToyModel(_encode, _frozen, _decode)
+
+
+def _params(seed=0):
+  rng = np.random.default_rng(seed)
+  q, _ = np.linalg.qr(rng.normal(size=(L, L)))
+  return {"A": jnp.asarray(0.3 * rng.normal(size=(L, 6)), jnp.float32),
+          "R": jnp.asarray(0.9 * q, jnp.float32)}
+
+
+PARAMS = _params()
+
+
+def _true_actions(seed, n):
+  rng = np.random.default_rng(100 + seed)
+  g = rng.uniform(-0.6, 0.6, size=(n, 4))
+  d = rng.uniform(-1.2, 1.2, size=(n, 2))
+  return np.concatenate([g, d], axis=1).astype(np.float32)
+
+
+def _task(seed, actions, params=PARAMS):
+  """Start voxels with a random latent, and the goal voxels ``actions`` lead to."""
+  rng = np.random.default_rng(seed)
+  start = np.zeros(VOX, np.float32)
+  start.reshape(-1)[:L] = rng.uniform(-0.5, 0.5, L)
+  latent = jnp.asarray(start.reshape(-1)[:L])
+  for a in actions:
+    latent = _manipulate(params, latent, jnp.asarray(a))
+  goal = start.copy()
+  goal.reshape(-1)[:L] = np.asarray(latent)
+  return start, goal
+
+
+CFG = PlanConfig()
+FAST = PlanConfig(max_iterations=30, patience=10, num_instances=4)
+
+
+@pytest.mark.parametrize("n", [1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_known_actions(n, seed):
+  true = _true_actions(seed, n)
+  start, goal = _task(seed, true)
+  r = planner.plan(MODEL, PARAMS, start, goal, n, jax.random.key(seed), CFG)
+  assert r.plan.shape == (n, 6) and r.predicted.shape == VOX
+  assert float(r.loss) < 1e-6
+  np.testing.assert_allclose(r.plan, true, atol=5e-3)
+  np.testing.assert_allclose(r.predicted, goal, atol=1e-3)
+  # The random starts were far from the answer.
+  init = planner.initial_plans(jax.random.key(seed), n, CFG)
+  assert np.abs(np.asarray(init) - true).max() > 0.3
+
+
+def test_voxel_mode_recovers_known_actions():
+  true = _true_actions(3, 2)
+  start, goal = _task(3, true)
+  r = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(3),
+                   dataclasses.replace(CFG, mode="voxel"))
+  np.testing.assert_allclose(r.plan, true, atol=5e-3)
+  assert float(r.loss) < 1e-8  # voxel MSE = latent MSE * L / 16384 here
+
+
+def test_result_fields_consistent():
+  start, goal = _task(0, _true_actions(0, 2))
+  r = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(0), FAST)
+  it = int(r.iterations)
+  assert r.losses.shape == (FAST.num_instances, FAST.max_iterations)
+  assert r.instance_plans.shape == (FAST.num_instances, 2, 6)
+  assert np.isfinite(np.asarray(r.losses[:, :it])).all()
+  assert np.isnan(np.asarray(r.losses[:, it:])).all()
+  np.testing.assert_allclose(r.instance_losses, np.nanmin(np.asarray(r.losses), axis=1))
+  assert float(r.loss) == float(np.min(r.instance_losses))
+  # The reported loss is the true loss of the returned plan.
+  pred = planner.predict(MODEL, PARAMS, start, r.plan)[-1]
+  np.testing.assert_allclose(float(r.loss), np.mean((pred.reshape(-1)[:L] -
+                                                     goal.reshape(-1)[:L]) ** 2), rtol=1e-4)
+
+
+def test_vmap_over_instances_equals_separate_runs():
+  # No early stop, so each instance runs the same iterations alone and side by side.
+  cfg = PlanConfig(max_iterations=40, patience=40)
+  start, goal = _task(5, _true_actions(5, 2))
+  init = planner.initial_plans(jax.random.key(5), 2, dataclasses.replace(cfg, num_instances=3))
+  together = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(0), cfg,
+                          init_plans=init)
+  for i in range(3):
+    alone = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(0), cfg,
+                         init_plans=init[i:i + 1])
+    np.testing.assert_allclose(alone.losses[0], together.losses[i], rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(alone.instance_plans[0], together.instance_plans[i], atol=1e-5)
+
+
+def test_early_stopping_triggers():
+  start, goal = _task(0, _true_actions(0, 1))
+  cfg = PlanConfig(max_iterations=100, patience=7)
+  r = planner.plan(FROZEN, PARAMS, start, goal, 1, jax.random.key(0), cfg)
+  # Iteration 0 sets the best; 7 more without improvement stop the search.
+  assert int(r.iterations) == cfg.patience + 1
+  assert np.isnan(np.asarray(r.losses[:, cfg.patience + 1:])).all()
+  init = planner.initial_plans(jax.random.key(0), 1, cfg)
+  np.testing.assert_array_equal(r.instance_plans, init)  # zero gradient: nothing moved
+  # A model that keeps improving runs to max_iterations.
+  r = planner.plan(MODEL, PARAMS, start, goal, 1, jax.random.key(0), cfg)
+  assert int(r.iterations) == cfg.max_iterations
+
+
+@pytest.mark.parametrize("model", [MODEL, FROZEN])
+def test_check_every_does_not_change_results(model):
+  start, goal = _task(1, _true_actions(1, 2))
+  cfg = PlanConfig(max_iterations=30, patience=5, num_instances=3)
+  one = planner.plan(model, PARAMS, start, goal, 2, jax.random.key(1), cfg)
+  four = planner.plan(model, PARAMS, start, goal, 2, jax.random.key(1),
+                      dataclasses.replace(cfg, check_every=4))
+  assert int(one.iterations) == int(four.iterations)
+  np.testing.assert_array_equal(one.losses, four.losses)
+  np.testing.assert_array_equal(one.instance_plans, four.instance_plans)
+
+
+def test_same_key_same_plan_and_keys_differ():
+  start, goal = _task(2, _true_actions(2, 2))
+  a = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(7), FAST)
+  b = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(7), FAST)
+  c = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(8), FAST)
+  np.testing.assert_array_equal(a.plan, b.plan)
+  np.testing.assert_array_equal(a.losses, b.losses)
+  assert not np.array_equal(a.instance_plans, c.instance_plans)
+  # Raw uint32 keys work too.
+  d = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.PRNGKey(7), FAST)
+  assert d.plan.shape == (2, 6)
+
+
+def test_initial_plan_distribution():
+  cfg = PlanConfig(num_instances=4000, grasp_range=0.5, max_displacement=1.0)
+  p = np.asarray(planner.initial_plans(jax.random.key(0), 1, cfg))[:, 0]
+  assert p.shape == (4000, 6)
+  assert np.abs(p[:, :4]).max() <= 0.5 and np.abs(p[:, 4:]).max() <= 1.0
+  one_hand = np.all(p[:, 0:2] == p[:, 2:4], axis=1)
+  assert 0.45 < one_hand.mean() < 0.55
+  assert np.abs(p[:, 4:]).mean() == pytest.approx(0.5, abs=0.03)
+
+
+def test_plan_inside_user_jit_and_no_recompile():
+  true = _true_actions(4, 1)
+  start, goal = _task(4, true)
+  eager = planner.plan(MODEL, PARAMS, start, goal, 1, jax.random.key(4), CFG)
+
+  @jax.jit
+  def user(params, s, g, key):
+    r = planner.plan(MODEL, params, s, g, 1, key, CFG)
+    return r.plan, r.loss
+
+  p, loss = user(PARAMS, jnp.asarray(start), jnp.asarray(goal), jax.random.key(4))
+  np.testing.assert_allclose(p, eager.plan, atol=1e-5)
+  np.testing.assert_allclose(loss, eager.loss, atol=1e-8)
+  # New tasks and traced hyperparameters reuse the compiled program.
+  before = planner._plan_jit._cache_size()
+  s2, g2 = _task(9, _true_actions(9, 1))
+  planner.plan(MODEL, PARAMS, s2, g2, 1, jax.random.key(1), CFG)
+  planner.plan(MODEL, PARAMS, s2, g2, 1, jax.random.key(1),
+               dataclasses.replace(CFG, eta_plus=1.2, step_init=0.05, length_penalty=0.3))
+  assert planner._plan_jit._cache_size() == before
+
+
+def test_plan_batch_equals_plan():
+  tasks = [_task(s, _true_actions(s, 2)) for s in range(3)]
+  starts = np.stack([t[0] for t in tasks])
+  goals = np.stack([t[1] for t in tasks])
+  keys = jax.random.split(jax.random.key(0), 3)
+  batch = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST)
+  assert batch.plan.shape == (3, 2, 6) and batch.predicted.shape == (3,) + VOX
+  for b in range(3):
+    one = planner.plan(MODEL, PARAMS, starts[b], goals[b], 2, keys[b], FAST)
+    np.testing.assert_allclose(batch.plan[b], one.plan, atol=1e-4)
+    np.testing.assert_allclose(batch.losses[b], one.losses, rtol=1e-4, atol=1e-9)
+    assert int(batch.iterations[b]) == int(one.iterations)
+
+
+@pytest.mark.parametrize("true_n", [1, 2])
+def test_plan_auto_picks_the_length(true_n):
+  true = _true_actions(6, true_n)
+  start, goal = _task(6, true)
+  cfg = dataclasses.replace(CFG, length_penalty=1e-4)
+  r = planner.plan_auto(MODEL, PARAMS, start, goal, 3, jax.random.key(6), cfg)
+  assert int(r.length) == true_n
+  assert r.plan.shape == (3, 6) and r.length_losses.shape == (3,)
+  np.testing.assert_allclose(r.plan[:true_n], true, atol=1e-2)
+  assert np.isnan(np.asarray(r.plan[true_n:])).all()
+  assert float(r.score) == pytest.approx(float(r.loss) + 1e-4 * true_n, rel=1e-5)
+  if true_n == 2:
+    assert float(r.length_losses[0]) > 1e-3  # one step cannot reach this goal
+  np.testing.assert_allclose(r.predicted, goal, atol=2e-2)
+
+
+def test_predict_shapes():
+  start, _ = _task(0, [])
+  out = planner.predict(MODEL, PARAMS, start, _true_actions(0, 3))
+  assert out.shape == (3,) + VOX
+
+
+def test_plan_flops_formula():
+  f = planner.plan_flops(ModelConfig(), 3, CFG)
+  sizes = planner.manipulator_sizes(ModelConfig())
+  assert sizes[0] == (518, 1024) and sizes[-1] == (1030, 512) and len(sizes) == 9
+  s = 518 * 1024 + 7 * 1030 * 1024 + 1030 * 512
+  assert f.per_iteration == 10 * 3 * 4 * s
+  enc, dec = planner.conv_flops(ModelConfig())
+  assert f.setup == 2 * enc + 3 * 2 * s + dec
+  assert f.max_total == f.setup + 100 * f.per_iteration
+  v = planner.plan_flops([(4, 3), (3, 2)], 2, PlanConfig(mode="voxel", num_instances=1),
+                         decoder_flops=10)
+  assert v.per_iteration == 2 * 4 * 18 + 2 * 10
+  with pytest.raises(ValueError, match="decoder_flops"):
+    planner.plan_flops([(4, 3)], 1, PlanConfig(mode="voxel"))
+
+
+class TestBadInput:
+
+  start, goal = _task(0, _true_actions(0, 1))
+
+  def _plan(self, **kw):
+    args = dict(model=MODEL, params=PARAMS, start_voxels=self.start, goal_voxels=self.goal,
+                n=1, key=jax.random.key(0), config=FAST)
+    args.update(kw)
+    return planner.plan(**args)
+
+  def test_start_rank(self):
+    with pytest.raises(ValueError, match="start must be voxels"):
+      self._plan(start_voxels=self.start[0])
+
+  def test_start_shape_vs_model(self):
+    with pytest.raises(ValueError, match=r"start/goal have shape \(32, 32, 8\)"):
+      self._plan(start_voxels=self.start[..., :8], goal_voxels=self.goal[..., :8])
+
+  def test_goal_shape(self):
+    with pytest.raises(ValueError, match="goal has shape"):
+      self._plan(goal_voxels=self.goal[..., :8])
+
+  def test_dtype(self):
+    with pytest.raises(ValueError, match="goal must have a boolean, integer or real"):
+      self._plan(goal_voxels=self.goal.astype(np.complex64))
+
+  def test_integer_and_bool_voxels_accepted(self):
+    self._plan(start_voxels=self.start > 0.5, goal_voxels=(self.goal > 0.5).astype(np.int32))
+
+  def test_non_finite(self):
+    bad = self.goal.copy()
+    bad[3, 4, 5] = np.nan
+    with pytest.raises(ValueError, match="goal contains non-finite"):
+      self._plan(goal_voxels=bad)
+    bad[3, 4, 5] = np.inf
+    with pytest.raises(ValueError, match="start contains non-finite"):
+      self._plan(start_voxels=bad)
+
+  @pytest.mark.parametrize("n", [0, -1, 1.5, True])
+  def test_n(self, n):
+    with pytest.raises(ValueError, match="n must be an integer >= 1"):
+      self._plan(n=n)
+
+  def test_params_from_another_model(self):
+    other = dict(PARAMS, A=jnp.zeros((L, 5)))
+    with pytest.raises(ValueError, match="params do not match the model"):
+      self._plan(params=other)
+    with pytest.raises(ValueError, match="params do not match the model"):
+      self._plan(params={"A": PARAMS["A"]})
+
+  def test_key(self):
+    with pytest.raises(ValueError, match="key must be a PRNG key"):
+      self._plan(key=jnp.zeros(3, jnp.uint32))
+
+  def test_config_and_model(self):
+    with pytest.raises(ValueError, match="config must be a PlanConfig"):
+      self._plan(config={"mode": "latent"})
+    with pytest.raises(ValueError, match="model must have callable"):
+      self._plan(model=(lambda p, v: v,))
+
+  def test_init_plans(self):
+    with pytest.raises(ValueError, match="init_plans must have shape"):
+      self._plan(init_plans=jnp.zeros((3, 2, 6)))
+
+  def test_batch_keys(self):
+    starts = np.stack([self.start] * 2)
+    goals = np.stack([self.goal] * 2)
+    with pytest.raises(ValueError, match="keys must be a PRNG key of shape \\(2,\\)"):
+      planner.plan_batch(MODEL, PARAMS, starts, goals, 1, jax.random.split(
+          jax.random.key(0), 3), FAST)
+    with pytest.raises(ValueError, match="starts must be voxels"):
+      planner.plan_batch(MODEL, PARAMS, self.start, self.goal, 1, jax.random.key(0), FAST)
