@@ -18,7 +18,7 @@ import os
 import time
 
 import numpy as np
-from absl import app, flags
+from absl import app, flags, logging
 
 from emdjax import configs, rng
 from emdjax.data import dataset
@@ -132,6 +132,7 @@ HEADER = (["split", "row", "stat"] +
 
 def main(argv):
   del argv
+  logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
   fig_dir = os.path.join(_OUT.value, "figures") if _FIGURES.value else None
   results, timing = run_all(_DATA.value, _RUNS.value, _PLANNERS.value, _SPLITS.value,
                             _PER_KIND.value, _BASELINES.value, _BACKEND.value, _BATCH.value,

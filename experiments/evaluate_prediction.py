@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from absl import app, flags
+from absl import app, flags, logging
 
 from emdjax import rng
 from emdjax.data import config as data_config
@@ -72,6 +72,7 @@ HEADER = ["split", "config", "measure", "D(E(s_i)) ours", "paper", "D(E(s_i+1)) 
 
 def main(argv):
   del argv
+  logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
   results = evaluate(_DATA.value, _RUNS.value, _SPLITS.value, _SEED.value, _MAX.value,
                      _WHICH.value)
   prov = tables.provenance([_SEED.value], extra={"dataset": os.path.abspath(_DATA.value)})

@@ -20,7 +20,7 @@ import time
 
 import jax
 import numpy as np
-from absl import app, flags
+from absl import app, flags, logging
 
 from emdjax import configs, rng
 from emdjax.data import dataset
@@ -33,7 +33,7 @@ from emdjax.train import checkpoint, trainer
 _OUT = flags.DEFINE_string("out", "outputs/quickstart", "Output directory.")
 _SEED = flags.DEFINE_integer("seed", 0, "The run's one seed.")
 _GRID = flags.DEFINE_integer("grid", 15, "Cloth vertices per side.")
-_SEQUENCES = flags.DEFINE_list("sequences", ["32", "8", "8"],
+_SEQUENCES = flags.DEFINE_list("sequences", ["24", "6", "6"],
                                "Train, test and validation sequences.")
 _STEPS = flags.DEFINE_integer("steps", 400, "Training batches.")
 _FEATURES = flags.DEFINE_list("features", ["8", "8", "16", "16", "32", "64"],
@@ -55,6 +55,7 @@ def _experiment(steps: int, features, lr: float, seed: int, subdivide: int):
 
 def main(argv):
   del argv
+  logging.set_verbosity(logging.ERROR)  # orbax logs every checkpoint step at INFO
   t_start = time.perf_counter()
   out = os.path.abspath(_OUT.value)
   os.makedirs(out, exist_ok=True)

@@ -15,6 +15,7 @@ import os
 import sys
 
 from absl import app
+from absl import logging
 from absl import flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -65,6 +66,7 @@ def build_experiment(name: str):
 
 def main(argv):
   del argv
+  logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
   try:
     e = build_experiment(_CONFIG.value)
   except ValueError as err:

@@ -71,7 +71,7 @@ def prediction_scores(params, split: dataset.Split,
     scores, valid = _chunk_scores(params, split, key, start, model_config=model_config,
                                   voxel_config=voxel_config, augment_config=augment_config,
                                   chunk=chunk)
-    keep = np.asarray(valid)
+    keep = np.array(valid)
     keep[max(0, total - start):] = False
     for name, value in jax.device_get(scores).items():
       out.setdefault(name, []).append(np.asarray(value, np.float64)[keep])

@@ -177,8 +177,11 @@ class MjxSimulator:
   Contact buffers: ``naconmax`` counts contacts over all worlds and ``njmax``
   constraint rows per world; overflow corrupts the step, so every batch checks
   ``Data.overflow`` and flags the affected worlds (``SimResult.overflow``) and, with
-  ``raise_on_overflow``, raises. Measured need on a 41 x 41 cloth: about 1.7 V
-  contacts and 6.5 V rows per world (V vertices); defaults 2.5 V and 8 V.
+  ``raise_on_overflow``, raises. FACTS.md measured about 1.7 V contacts and 6.5 V
+  rows per world (V vertices) for a single lifted corner of a 41 x 41 cloth; the
+  first full dataset run on an H100 (21 x 21, 725 worlds) overflowed the broadphase
+  at 2.5 V contacts per world once folded, multi-layer states appeared, so the
+  default is 6 V contacts and 8 V rows (BUILD_NOTES.md, "GPU run").
   """
 
   backend = "mjx"
@@ -195,7 +198,7 @@ class MjxSimulator:
     v = config.num_vertices
     self.config = config
     self.batch_size = batch_size
-    self.naconmax_per_world = naconmax_per_world or int(2.5 * v)
+    self.naconmax_per_world = naconmax_per_world or 6 * v
     self.njmax = njmax or 8 * v
     steps_per_frame = int(np.ceil(config.frame_dt / config.timestep - 1e-9))
     self.chunk_steps = chunk_steps or steps_per_frame
@@ -209,11 +212,12 @@ class MjxSimulator:
     self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     self.rest = cloth.vertex_rest_positions(self.model, config)
     mx = mjx.put_model(self.model, impl="warp")
-    # Keep the buffer-overflow warnings, silence the solver's iteration-limit ones
-    # (they are expected with a small fixed iteration budget).
+    # Silence MuJoCo Warp's per-step overflow prints: the overflow bits are read back
+    # and reported once per batch below (the prints gave 13.5 M log lines in one
+    # overflowing H100 run), and the iteration-limit ones are expected with a small
+    # fixed solver budget.
     impl = mx.opt._impl  # pylint: disable=protected-access
-    opt = mx.opt.replace(_impl=impl.replace(
-        warn_overflow=int(impl.warn_overflow) & _BUFFER_OVERFLOW_BITS))
+    opt = mx.opt.replace(_impl=impl.replace(warn_overflow=0))
     # Commit every argument to one device: a mix of committed and uncommitted
     # arguments across calls compiles the program twice (measured).
     self.device = jax.devices()[0]
