@@ -33,9 +33,9 @@ from emdjax.train import checkpoint, trainer
 _OUT = flags.DEFINE_string("out", "outputs/quickstart", "Output directory.")
 _SEED = flags.DEFINE_integer("seed", 0, "The run's one seed.")
 _GRID = flags.DEFINE_integer("grid", 15, "Cloth vertices per side.")
-_SEQUENCES = flags.DEFINE_list("sequences", ["24", "6", "6"],
+_SEQUENCES = flags.DEFINE_list("sequences", ["16", "4", "4"],
                                "Train, test and validation sequences.")
-_STEPS = flags.DEFINE_integer("steps", 400, "Training batches.")
+_STEPS = flags.DEFINE_integer("steps", 240, "Training batches.")
 _FEATURES = flags.DEFINE_list("features", ["8", "8", "16", "16", "32", "64"],
                               "Encoder feature maps of the small model.")
 _LR = flags.DEFINE_float("learning_rate", 1e-3, "Manhattan step (the paper's 5e-5 is for "
@@ -102,7 +102,8 @@ def main(argv):
                           batch.s_after, np.asarray(rec), np.asarray(pred), batch.action)
 
   # 4. Closed-loop planning in the simulator.
-  batch_step = backends.make_batch_step_fn(backends.make_simulator(sim_config, "cpu"))
+  batch_step = backends.make_batch_step_fn(backends.make_simulator(sim_config, "cpu"),
+                                          strict=False)
   all_tasks = tasks_lib.planning_tasks(test, kinds=((1, 0), (1, 1), (2, 0)),
                                        per_kind=_TASKS.value,
                                        key=rng.step_key(rng.stream(_SEED.value, "eval"), 0))

@@ -219,3 +219,10 @@ def test_bad_inputs_name_the_argument():
     ModelConfig(upsample="bilinear")
   with pytest.raises(ValueError, match="voxel_shape"):
     ModelConfig(voxel_shape=(32, 32))
+
+
+def test_make_model_equal_for_equal_configs():
+  # Equal models are one static argument to jit: no recompilation per make_model call.
+  a, b = emd.make_model(ModelConfig()), emd.make_model(ModelConfig())
+  assert a == b and hash(a) == hash(b)
+  assert a != emd.make_model(ModelConfig(discretize=False))

@@ -186,3 +186,27 @@ def test_mjx_overflow_is_flagged():
     strict.simulate(flat[None], acts)
   with pytest.raises(ValueError, match="batch_size"):
     backends.make_simulator(cfg, "mjx")
+
+
+class _FakeSimulator:
+  """Moves every world by +1 m in x; world 1 blows up (NaN), world 2 is 'not at rest'."""
+
+  def simulate(self, vertices, actions):
+    out = np.asarray(vertices, np.float64) + np.array([1.0, 0.0, 0.0])
+    out[1] = np.nan
+    b = out.shape[0]
+    return backends.SimResult(vertices=out, grasped=np.ones(b, bool),
+                              diverged=np.array([False, True, True]), max_speed=np.zeros(b),
+                              world_steps=np.ones(b, np.int64), overflow=np.zeros(b, bool))
+
+
+def test_batch_step_strict_and_tolerant():
+  x = np.zeros((3, 4, 3), np.float32)
+  a = np.zeros((3, 6), np.float32)
+  with pytest.raises(RuntimeError, match=r"diverged in worlds \[1 2\]"):
+    backends.make_batch_step_fn(_FakeSimulator())(x, a)
+  with pytest.warns(RuntimeWarning, match="diverged"):
+    out = backends.make_batch_step_fn(_FakeSimulator(), strict=False)(x, a)
+  np.testing.assert_allclose(out[0, :, 0], 1.0)  # fine world: simulated
+  np.testing.assert_allclose(out[1], 0.0)  # non-finite world: keeps its input
+  np.testing.assert_allclose(out[2, :, 0], 1.0)  # finite but not at rest: kept as simulated

@@ -19,6 +19,7 @@ U[-m_init, m_init] and zero, ``U`` at U[-action_init, action_init].
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, Callable, NamedTuple
 
@@ -255,11 +256,23 @@ def predict(params: Params, voxels: jax.typing.ArrayLike, actions: jax.typing.Ar
   return decode(params, rollout(params, latent, actions, config)[-1], config)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Bound:
+  """``fn`` with ``config`` bound; equal and hashing alike for equal configs, so two
+  ``make_model(config)`` calls hit the same jit cache entry (``functools.partial``
+  compares by identity and made every call a new compile)."""
+
+  fn: Callable
+  config: ModelConfig
+
+  def __call__(self, *args):
+    return self.fn(*args, config=self.config)
+
+
 def make_model(config: ModelConfig) -> Model:
   """The ``Model`` of ``config``: ``encode``, ``manipulate``, ``decode`` bound to it."""
-  return Model(encode=functools.partial(encode, config=config),
-               manipulate=functools.partial(manipulate, config=config),
-               decode=functools.partial(decode, config=config))
+  return Model(encode=_Bound(encode, config), manipulate=_Bound(manipulate, config),
+               decode=_Bound(decode, config))
 
 
 def param_count(params: Params) -> int:

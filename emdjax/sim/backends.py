@@ -21,10 +21,12 @@ network-frame step (shift by the displacement) is ``make_step_fn``.
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any, Callable, NamedTuple, Protocol
 
 import mujoco
 import mujoco.batch  # noqa: F401  (registers mujoco.batch)
+
 import numpy as np
 
 from emdjax.sim import cloth
@@ -350,18 +352,33 @@ def shift_to_next_frame(settled: np.ndarray, actions: np.ndarray,
   return settled - shift
 
 
-def make_batch_step_fn(simulator: Simulator) -> Callable[[Any, Any], np.ndarray]:
+def make_batch_step_fn(simulator: Simulator, strict: bool = True
+                       ) -> Callable[[Any, Any], np.ndarray]:
   """``step(vertices [B, V, 3], actions [B, 6]) -> next [B, V, 3]`` (network frames).
 
-  Raises RuntimeError naming the worlds whose simulation diverged.
+  Args:
+    simulator: a batched simulator (``make_simulator``).
+    strict: raise RuntimeError naming the worlds whose simulation diverged (data
+      generation, tests). With ``strict=False`` (executing plans for evaluation, where
+      a planner may propose wild actions) a diverged world keeps its simulated state
+      when that is finite, or its input state otherwise, and a warning names them.
   """
 
   def step(vertices, actions) -> np.ndarray:
     a = manip.check_actions(actions)
-    result = simulator.simulate(np.asarray(vertices, np.float64), a)
-    if result.diverged.any():
-      raise RuntimeError(f"simulation diverged in worlds {np.nonzero(result.diverged)[0]}")
-    return shift_to_next_frame(result.vertices, a, result.grasped).astype(np.float32)
+    x = np.asarray(vertices, np.float64)
+    result = simulator.simulate(x, a)
+    bad = np.nonzero(result.diverged)[0]
+    if bad.size and strict:
+      raise RuntimeError(f"simulation diverged in worlds {bad}")
+    out = shift_to_next_frame(result.vertices, a, result.grasped)
+    if bad.size:
+      broken = ~np.all(np.isfinite(out.reshape(out.shape[0], -1)), axis=1)
+      out[broken] = x[broken]
+      warnings.warn(f"simulation diverged (non-finite, out of the scene or not at rest) in "
+                    f"worlds {bad}; non-finite ones ({np.nonzero(broken)[0]}) keep their "
+                    f"input state", RuntimeWarning, stacklevel=2)
+    return out.astype(np.float32)
 
   return step
 

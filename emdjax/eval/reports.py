@@ -1,0 +1,271 @@
+"""The paper's tables from trained runs: computing them, and their rows beside the paper.
+
+Shared by ``experiments/evaluate_prediction.py``, ``experiments/evaluate_planning.py``
+and ``experiments/ablation.py`` (each a thin launcher over these functions).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import jax
+import numpy as np
+
+from emdjax import configs, rng
+from emdjax.data import config as data_config
+from emdjax.data import dataset
+from emdjax.data import tasks as tasks_lib
+from emdjax.data import voxel
+from emdjax.eval import figures, paper, planning, prediction, runs, tables
+from emdjax.model import emd
+
+# ------------------------------------------------------------------- Table 3
+
+
+def _labels(experiments) -> list[str]:
+  """Row names: the configuration name, plus ``/s<seed>`` when several seeds appear."""
+  names = [e.name for e in experiments]
+  if len(set(names)) == len(names):
+    return names
+  return [f"{e.name}/s{e.train.seed}" for e in experiments]
+
+
+def _paper_name(label: str) -> str:
+  return label.split("/")[0]
+
+
+def prediction_report(data: str, workdirs, splits, seed: int, max_examples=None,
+                      which: str = "best", log=print) -> dict:
+  """``{run name: {"workdir", "step", split: summary}}`` (``prediction.summarize_scores``)."""
+  out = {}
+  loaded = [runs.load_run(w, which) for w in workdirs]
+  for workdir, label, (exp, params, meta) in zip(workdirs, _labels([l[0] for l in loaded]),
+                                                  loaded):
+    out[label] = {"workdir": workdir, "step": meta["step"]}
+    for split in splits:
+      scores = prediction.prediction_scores(
+          params, dataset.load(data, split), exp.model, exp.voxel,
+          key=rng.stream(seed, "eval"),
+          augment_config=data_config.AugmentConfig(failures=False), max_examples=max_examples)
+      s = out[label][split] = prediction.summarize_scores(scores)
+      log(f"{label} {split}: pred MSE {s['mse']['pred']['mean']:.5f} binary "
+          f"{s['binary']['pred']['mean']:.5f} | D(E(s_i)) MSE {s['mse']['rec_before']['mean']:.5f}")
+  return out
+
+
+PREDICTION_HEADER = ["split", "config", "measure", "D(E(s_i)) ours", "paper", "D(E(s_i+1)) ours",
+                     "paper", "D(M(E(s_i),m_i)) ours", "paper", "examples"]
+
+
+def prediction_rows(results: dict, splits) -> list[list]:
+  """Table 3 rows: ours ``mean (std)`` beside the paper's for each pathway."""
+  rows = []
+  for split in splits:
+    for name, res in results.items():
+      ref = paper.TABLE3.get(split, {}).get(_paper_name(name))
+      for measure in prediction.MEASURES:
+        row = [split, name, measure]
+        for p in prediction.PATHWAYS:
+          s = res[split][measure][p]
+          row.append(f"{s['mean']:.5f} ({s['std']:.4f})")
+          row.append(f"{ref[measure][p][0]:.5f} ({ref[measure][p][1]:.4f})" if ref else "-")
+        row.append(res[split][measure]["pred"]["n"])
+        rows.append(row)
+  return rows
+
+
+# ---------------------------------------------------------------- Tables 4, 6
+
+
+def make_batch_step(data: str, backend: str, batch_size: int | None = None):
+  """The dataset's own simulator, batched, returning states in the network's frame;
+  a diverged world is scored as it ends (with a warning), not fatal to the table."""
+  from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
+  d = dataset.load_meta(data)["sim_config"]
+  sim_config = configs.SimConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                    for k, v in d.items()})
+  sim = backends.make_simulator(sim_config, backend, batch_size=batch_size)
+  return backends.make_batch_step_fn(sim, strict=False)
+
+
+def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, baselines,
+                    batch_step, seed: int, figure_dir: str | None = None,
+                    num_figures: int = 0, log=print) -> tuple[dict, dict]:
+  """Closed-loop planning of every run with its planners, and the baselines.
+
+  Args:
+    planners_for: ``f(experiment) -> list of modes`` ("latent", "voxel").
+
+  Returns:
+    ``({split: {row: {kind: summary}}}, {row: {kind: planning seconds per task}})``;
+    voxel-planner rows are named ``<config>*`` as in the paper.
+  """
+  loaded = [runs.load_run(w) for w in workdirs]
+  labels = _labels([l[0] for l in loaded])
+  voxel_config = loaded[0][0].voxel if loaded else configs.VoxelConfig()
+  models = [emd.make_model(exp.model) for exp, _, _ in loaded]
+  results: dict = {}
+  timing: dict = {}
+  for split in splits:
+    all_tasks = tasks_lib.planning_tasks(dataset.load(data, split), per_kind=per_kind,
+                                         key=rng.step_key(rng.stream(seed, "eval"), 0))
+    res = results.setdefault(split, {})
+    for (n, i), tasks in all_tasks.items():
+      kind = f"{n}-{i}"
+      k = int(tasks.actions.shape[0])
+      t0 = time.perf_counter()
+      if "nothing" in baselines:
+        res.setdefault("do nothing", {})[kind] = planning.summarize(
+            planning.do_nothing(tasks, voxel_config))
+      if "random" in baselines:
+        acts = planning.random_actions(rng.step_key(rng.stream(seed, "plan"), 1000 + 10 * n + i),
+                                       k, n, configs.PlanConfig())
+        res.setdefault("random plan", {})[kind] = planning.summarize(
+            planning.execute_actions(tasks, acts, batch_step, voxel_config))
+      if "truth" in baselines:
+        res.setdefault("dataset actions", {})[kind] = planning.summarize(
+            planning.execute_actions(tasks, np.asarray(tasks.actions), batch_step, voxel_config))
+      for label, model, (exp, params, _) in zip(labels, models, loaded):
+        for mode in planners_for(exp):
+          row = label + ("*" if mode == "voxel" else "")
+          out = planning.closed_loop_batch(
+              model, params, tasks, batch_step, exp.voxel,
+              dataclasses.replace(exp.plan, mode=mode),
+              rng.step_key(rng.stream(seed, "plan"), 10 * n + i))
+          res.setdefault(row, {})[kind] = planning.summarize(out)
+          timing.setdefault(row, {})[kind] = out.plan_seconds / max(k, 1)
+          if figure_dir and num_figures and split == splits[0]:
+            _plan_figures(figure_dir, row, kind, exp, tasks, out, num_figures)
+      log(f"[{split} {kind}] {k} tasks in {time.perf_counter() - t0:.1f}s: " + ", ".join(
+          f"{name} {r[kind]['mean']:.4f}" for name, r in res.items() if kind in r))
+  return results, timing
+
+
+def _plan_figures(figure_dir, row, kind, exp, tasks, out, num):
+  m = min(num, len(out.errors))
+  observe = jax.jit(jax.vmap(lambda v: voxel.observe(v, exp.voxel)))
+  tag = row.replace("*", "star")
+  figures.plan_rows(os.path.join(figure_dir, f"plans_{tag}_{kind}.png"),
+                    np.asarray(observe(tasks.start_vertices[:m])),
+                    np.asarray(observe(tasks.goal_vertices[:m])), list(out.actions[:m]),
+                    list(out.predicted[:m]), list(out.achieved[:m]), errors=list(out.errors[:m]))
+  figures.search_progress(os.path.join(figure_dir, f"search_{tag}_{kind}.png"),
+                          out.search_losses[0], title=f"{row} {kind}: first plan's search")
+
+
+PLANNING_HEADER = (["split", "row", "stat"] +
+                   [c for k in paper.KINDS for c in (f"{k} ours", f"{k} paper")] + ["tasks"])
+
+
+def planning_rows(results: dict) -> list[list]:
+  """Table 4/6 rows: mean, std and median per subsequence type, beside the paper's."""
+  rows = []
+  for split, res in results.items():
+    for name, kinds in res.items():
+      key = _paper_name(name).rstrip("*") + ("*" if name.endswith("*") else "")
+      ref = paper.TABLE4.get(split, {}).get(key)
+      for stat in ("mean", "std", "median"):
+        row = [split, name, stat]
+        for kind in paper.KINDS:
+          s = kinds.get(kind)
+          row.append(f"{s[stat]:.4f}" if s else "-")
+          row.append(f"{ref[kind][stat]:.4f}" if ref else "-")
+        row.append(max((s["n"] for s in kinds.values()), default=0))
+        rows.append(row)
+  return rows
+
+
+# ------------------------------------------------------------------- Table 5
+
+
+def plan_times(workdirs, data: str, modes_for, lengths=(1, 2, 3), count: int = 20,
+               seed: int = 0) -> dict:
+  """Mean and std of single-task plan time per length, over test-split tasks.
+
+  Each length is compiled and warmed up once before ``count`` timed plans (device-
+  synchronised), as the paper's Table 5 reports steady-state times.
+  """
+  from emdjax.plan import planner  # pylint: disable=g-import-not-at-top
+  test = dataset.load(data, "test")
+  out = {}
+  for workdir in workdirs:
+    exp, params, _ = runs.load_run(workdir)
+    model = emd.make_model(exp.model)
+    observe = jax.jit(jax.vmap(lambda v: voxel.observe(v, exp.voxel)))
+    for mode in modes_for(exp):
+      row = exp.name + ("*" if mode == "voxel" else "")
+      pc = dataclasses.replace(exp.plan, mode=mode)
+      for n in lengths:
+        n_seq = test.vertices.shape[0]
+        idx = np.arange(count) % n_seq
+        starts = observe(jax.numpy.asarray(test.vertices[idx, 0]))
+        goals = observe(jax.numpy.asarray(test.vertices[idx, n]))
+        key = rng.step_key(rng.stream(seed, "plan"), 100 + n)
+        jax.block_until_ready(planner.plan(model, params, starts[0], goals[0], n, key, pc).plan)
+        times = []
+        for j in range(count):
+          t = time.perf_counter()
+          jax.block_until_ready(planner.plan(model, params, starts[j], goals[j], n,
+                                             jax.random.fold_in(key, j), pc).plan)
+          times.append(time.perf_counter() - t)
+        out.setdefault(row, {})[n] = (float(np.mean(times)), float(np.std(times)))
+  return out
+
+
+TIMES_HEADER = ["row", "n=1 ours (s)", "paper (s)", "n=2 ours (s)", "paper (s)", "n=3 ours (s)",
+                "paper (s)"]
+
+
+def times_rows(times: dict) -> list[list]:
+  """Table 5 rows: mean (std) seconds per plan length beside the paper's GTX 1080."""
+  rows = []
+  for row, per_n in times.items():
+    ref = paper.TABLE5.get(row, {})
+    cells = [row]
+    for n in (1, 2, 3):
+      cells.append(f"{per_n[n][0]:.4f} ({per_n[n][1]:.4f})" if n in per_n else "-")
+      cells.append(f"{ref[n][0]:.2f} ({ref[n][1]:.3f})" if n in ref else "-")
+    rows.append(cells)
+  return rows
+
+
+# ------------------------------------------------------------------- writing
+
+PREDICTION_NOTES = ["All augmentation except failure-to-grasp, as the paper's scores; "
+                    "predictions clipped to [0, 1]. Paper: Arnold & Yamazaki 2019, Table 3 "
+                    "(Blender data)."]
+
+PLANNING_NOTES = ["Baselines: 'do nothing' scores the start state, 'random plan' executes a "
+                  "random plan, 'dataset actions' re-executes the sequence's own actions in "
+                  "our simulator (its noise floor).",
+                  "Rows with * use the voxel planner (Figure 4A).",
+                  "Paper: Arnold & Yamazaki 2019, Tables 4 and 6 (Blender data)."]
+
+
+def write_prediction(out, stem, results, splits, prov, overwrite):
+  """Writes the Markdown, CSV and JSON files of Table 3."""
+  paths = tables.write(out, stem, "Table 3: outcome prediction, mean (std)",
+                       PREDICTION_HEADER, prediction_rows(results, splits),
+                       prov, notes=PREDICTION_NOTES, overwrite=overwrite)
+  paths.append(tables.write_json(os.path.join(out, f"{stem}.json"),
+                                 {"provenance": prov.__dict__, "results": results},
+                                 overwrite=overwrite))
+  return paths
+
+
+def write_planning(out, stem, results, timing, times, prov, overwrite):
+  """Writes Table 4 (and its JSON) and, when timed, Table 5."""
+  paths = tables.write(out, stem, "Table 4/6: closed-loop planning, binary error of the "
+                       "executed plan vs the goal", PLANNING_HEADER,
+                       planning_rows(results), prov, notes=PLANNING_NOTES, overwrite=overwrite)
+  if times:
+    paths += tables.write(out, f"{stem}_times", "Table 5: plan generation time per plan "
+                          "length, mean (std)", TIMES_HEADER, times_rows(times),
+                          prov, notes=["Paper: GTX 1080."], overwrite=overwrite)
+  paths.append(tables.write_json(os.path.join(out, f"{stem}.json"),
+                                 {"provenance": prov.__dict__, "results": results,
+                                  "plan_seconds_per_task": timing, "plan_times": times},
+                                 overwrite=overwrite))
+  return paths

@@ -1,0 +1,102 @@
+"""End-to-end runs of the experiment launchers on a tiny dataset and a tiny model.
+
+Each launcher runs as a subprocess exactly as a user types it; the checks are on
+the structure of what it writes and on the numbers being finite and in range.
+"""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY_MODEL = ["--features=2,2,2,2,2,4"]
+
+
+def _run(script, *args, timeout=600):
+  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), *args],
+                        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
+  assert proc.returncode == 0, f"{script} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+  return proc.stdout
+
+
+def _csv_rows(path):
+  with open(path) as f:
+    return [r for r in csv.reader(f) if r and not r[0].startswith("#")]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+  out = tmp_path_factory.mktemp("data") / "tiny"
+  _run("generate_data.py", f"--out={out}", "--grid=5", "--num_train=6", "--num_test=6",
+       "--num_val=2", "--chunk_size=7", "--progress=false")
+  return str(out)
+
+
+def test_generate_launcher_wrote_a_complete_dataset(tiny_data):
+  meta = json.load(open(os.path.join(tiny_data, "meta.json")))
+  assert meta["complete"] is True
+  v = np.load(os.path.join(tiny_data, "vertices.npy"), mmap_mode="r")
+  assert v.shape == (14, 4, 25, 3) and np.all(np.isfinite(v))
+
+
+def test_ablation_writes_every_table(tiny_data, tmp_path):
+  out = tmp_path / "results"
+  _run("ablation.py", f"--data={tiny_data}", f"--workdir={tmp_path / 'runs'}",
+       "--configs=C4,C5", "--num_steps=6", "--eval_every=3", *TINY_MODEL, f"--out={out}",
+       "--splits=test", "--per_kind=1", "--time_plans=2")
+  for stem in ("table3", "table4", "table4_times"):
+    md = (out / f"{stem}.md").read_text()
+    assert "Command: `python" in md and "ablation.py" in md and "Device: cpu" in md
+  t3 = _csv_rows(out / "table3.csv")
+  assert t3[0][:3] == ["split", "config", "measure"]
+  assert {r[1] for r in t3[1:]} == {"C4", "C5"}
+  for r in t3[1:]:
+    mean = float(r[3].split()[0])
+    assert 0.0 <= mean <= 1.0
+    assert r[4] != "-"  # the paper's number sits beside ours
+  t4 = _csv_rows(out / "table4.csv")
+  names = {r[1] for r in t4[1:]}
+  assert {"C4", "C5", "C5*", "do nothing", "random plan", "dataset actions"} <= names
+  for r in t4[1:]:
+    for cell in r[3:-1:2]:
+      if cell != "-":
+        assert 0.0 <= float(cell) <= 1.0
+  t5 = _csv_rows(out / "table4_times.csv")
+  assert {r[0] for r in t5[1:]} == {"C4", "C5", "C5*"}
+  assert all(float(r[1].split()[0]) > 0 for r in t5[1:])
+  assert any(f.startswith("plans_") for f in os.listdir(out / "figures"))
+  # Rerunning resumes finished runs and refuses to overwrite the tables.
+  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "ablation.py"),
+                         f"--data={tiny_data}", f"--workdir={tmp_path / 'runs'}",
+                         "--configs=C4", "--num_steps=6", "--eval_every=3", *TINY_MODEL,
+                         f"--out={out}", "--splits=test", "--per_kind=1", "--time_plans=0"],
+                        cwd=ROOT, capture_output=True, text=True, timeout=600)
+  assert proc.returncode != 0 and "refusing to overwrite" in proc.stderr
+
+
+def test_train_then_evaluate_launchers(tiny_data, tmp_path):
+  run = tmp_path / "run"
+  _run("train.py", "--config=C4", f"--data={tiny_data}", f"--workdir={run}", "--num_steps=4",
+       "--eval_every=2", "--checkpoint_every=2", *TINY_MODEL, "--progress=false")
+  assert (run / "metrics.jsonl").exists() and (run / "curves.png").exists()
+  out = tmp_path / "results"
+  _run("evaluate_prediction.py", f"--data={tiny_data}", f"--runs={run}", "--splits=test",
+       f"--out={out}")
+  res = json.load(open(out / "table3.json"))["results"]["C4"]["test"]
+  for measure in ("mse", "binary"):
+    for pathway in ("rec_before", "rec_after", "pred"):
+      s = res[measure][pathway]
+      assert 0.0 <= s["mean"] <= 1.0 and s["n"] == 18
+  _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}", "--planners=latent",
+       "--splits=test", "--per_kind=1", "--baselines=nothing", "--figures=0",
+       "--time_plans=0", f"--out={out}")
+  plan = json.load(open(out / "table4.json"))["results"]["test"]
+  assert set(plan) == {"C4", "do nothing"}
+  assert set(plan["C4"]) == {"1-0", "1-1", "1-2", "2-0", "2-1", "3-0"}
+  assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4"].values())
