@@ -26,8 +26,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from emdjax.sim import backends  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.sim import cloth  # pylint: disable=g-import-not-at-top,wrong-import-position
+# The sim config is plain Python; MuJoCo itself is imported only by the sim task, so
+# the train and plan tasks run where MuJoCo is not installed.
 from emdjax.sim.config import SimConfig  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 _TASK = flags.DEFINE_string("task", "sim", "which benchmark to run")
@@ -62,6 +62,7 @@ def _peak_memory() -> dict:
 
 def _workload(config: SimConfig, worlds: int, steps: int, seed: int):
   """Start states and actions for one batch."""
+  from emdjax.sim import cloth  # pylint: disable=g-import-not-at-top
   gen = np.random.default_rng(seed)
   flat = cloth.flat_vertices(config)
   v = config.num_vertices
@@ -82,6 +83,7 @@ def _workload(config: SimConfig, worlds: int, steps: int, seed: int):
 
 def sim_task() -> list[dict]:
   """World-steps/s per grid and batch size."""
+  from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
   rows = []
   for grid in map(int, _GRID.value):
     for worlds in map(int, _WORLDS.value):
@@ -161,7 +163,9 @@ def _synthetic_split(grid: int, sequences: int, seed: int):
   import jax  # pylint: disable=g-import-not-at-top
   from emdjax.data import dataset  # pylint: disable=g-import-not-at-top
   gen = np.random.default_rng(seed)
-  flat = cloth.flat_vertices(SimConfig(grid=grid)).astype(np.float32)
+  u = np.linspace(-0.7, 0.7, grid, dtype=np.float32)
+  ux, uy = np.meshgrid(u, u, indexing="ij")  # vertex ix * grid + iy, as the flexcomp grid
+  flat = np.stack([ux.ravel(), uy.ravel(), np.full(grid * grid, 0.03, np.float32)], -1)
   vertices = flat + gen.normal(0, 0.05, (sequences, 4, grid * grid, 3)).astype(np.float32)
   actions = gen.uniform(-1, 1, (sequences, 3, 6)).astype(np.float32)
   hands = gen.integers(1, 3, (sequences, 3)).astype(np.int32)
