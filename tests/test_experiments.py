@@ -100,3 +100,23 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   assert set(plan) == {"C4", "do nothing"}
   assert set(plan["C4"]) == {"1-0", "1-1", "1-2", "2-0", "2-1", "3-0"}
   assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4"].values())
+
+
+def test_view_plan_renders_headless(tiny_data, tmp_path):
+  run = tmp_path / "run"
+  _run("train.py", "--config=C4", f"--data={tiny_data}", f"--workdir={run}", "--num_steps=2",
+       "--eval_every=2", "--checkpoint_every=2", *TINY_MODEL, "--progress=false")
+  png = tmp_path / "plan.png"
+  out = _run("view_plan.py", f"--data={tiny_data}", f"--run={run}", "--kind=1-0",
+             f"--out={png}")
+  assert "binary error to the goal" in out
+  with open(png, "rb") as f:
+    assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_mesh_triangles_cover_grid():
+  from emdjax.eval import render
+  tris = render.mesh_triangles(3)
+  assert tris.shape == (8, 3) and tris.min() == 0 and tris.max() == 8
+  # Every quad's two triangles share its diagonal and together use its four corners.
+  assert set(tris[0]) | set(tris[4]) == {0, 1, 3, 4}

@@ -79,14 +79,17 @@ def prediction_rows(results: dict, splits) -> list[list]:
 # ---------------------------------------------------------------- Tables 4, 6
 
 
+def sim_config(data: str) -> configs.SimConfig:
+  """The ``SimConfig`` a dataset was generated with."""
+  d = dataset.load_meta(data)["sim_config"]
+  return configs.SimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
 def make_batch_step(data: str, backend: str, batch_size: int | None = None):
   """The dataset's own simulator, batched, returning states in the network's frame;
   a diverged world is scored as it ends (with a warning), not fatal to the table."""
   from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
-  d = dataset.load_meta(data)["sim_config"]
-  sim_config = configs.SimConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                    for k, v in d.items()})
-  sim = backends.make_simulator(sim_config, backend, batch_size=batch_size)
+  sim = backends.make_simulator(sim_config(data), backend, batch_size=batch_size)
   return backends.make_batch_step_fn(sim, strict=False)
 
 
