@@ -20,10 +20,18 @@ log() { echo "[$(( $(date +%s) - start ))s] $*" | tee -a "$WORK/pipeline.log"; }
 py() { python3 "$@"; }
 
 log "device: $(nvidia-smi -L 2>/dev/null | head -1)"
+# A Warp kernel cache carried from an earlier machine skips ~330 s of kernel builds.
+if [ -f "${WARP_CACHE_IN:-.warpcache/warp_cache.tgz}" ]; then
+  mkdir -p ~/.cache && tar xzf "${WARP_CACHE_IN:-.warpcache/warp_cache.tgz}" -C ~/.cache
+  log "restored the Warp kernel cache"
+fi
 log "generate: batch $BATCH"
 py experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
    --progress=false > "$WORK/results/generate.log" 2>&1
 log "generate rc=$? $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
+# Save the Warp kernel cache (bring it back under $OUT, carry it as .warpcache/).
+tar czf "$WORK/warp_cache.tgz" -C ~/.cache warp 2>/dev/null && \
+  log "Warp cache saved: $(du -h "$WORK/warp_cache.tgz" | cut -f1)"
 
 left=$((deadline - $(date +%s) - EVAL_RESERVE_S))
 [ $left -lt 60 ] && left=60
