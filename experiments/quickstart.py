@@ -26,9 +26,9 @@ from emdjax import configs, rng
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
 from emdjax.data import voxel
-from emdjax.eval import figures, planning, prediction
+from emdjax.eval import figures, planning, prediction, runs
 from emdjax.model import emd
-from emdjax.train import checkpoint, trainer
+from emdjax.train import trainer
 
 _OUT = flags.DEFINE_string("out", "outputs/quickstart", "Output directory.")
 _SEED = flags.DEFINE_integer("seed", 0, "The run's one seed.")
@@ -43,14 +43,13 @@ _LR = flags.DEFINE_float("learning_rate", 1e-3, "Manhattan step (the paper's 5e-
 _TASKS = flags.DEFINE_integer("tasks", 2, "Planning tasks per subsequence type.")
 
 
-def _experiment(steps: int, features, lr: float, seed: int, subdivide: int):
+def _experiment(steps: int, features, lr: float, seed: int):
   e = configs.experiment("C4")
   model = dataclasses.replace(e.model, features=tuple(int(f) for f in features))
   train = dataclasses.replace(e.train, num_steps=steps, eval_every=max(1, steps // 4),
                               log_every=max(1, steps // 20), checkpoint_every=steps,
                               learning_rate=lr, seed=seed, patience=2)
-  return dataclasses.replace(e, model=model, train=train,
-                             voxel=dataclasses.replace(e.voxel, subdivide=subdivide))
+  return dataclasses.replace(e, model=model, train=train)
 
 
 def main(argv):
@@ -75,15 +74,14 @@ def main(argv):
         f"{summary['wall_s']:.0f} s", flush=True)
 
   # 2. Train.
-  subdivide = voxel.subdivision_for(sim_config.spacing, configs.VoxelConfig())
-  exp = _experiment(_STEPS.value, _FEATURES.value, _LR.value, _SEED.value, subdivide)
+  exp = _experiment(_STEPS.value, _FEATURES.value, _LR.value, _SEED.value)
   run_dir = os.path.join(out, "run_C4_small")
   print(f"[2/4] training {exp.name} (features {exp.model.features}) for "
         f"{exp.train.num_steps} batches in {run_dir}", flush=True)
   result = trainer.train_on_dataset(exp, data_dir, run_dir)
   print(f"      best validation loss_s {result['best_val_loss_s']:.5f} at step "
         f"{result['best_step']}", flush=True)
-  params, _ = checkpoint.load_params(run_dir, "best")
+  exp, params, _ = runs.load_run(run_dir)  # with the voxel config training used
   model = emd.make_model(exp.model)
 
   # 3. Prediction scores and figure on the test split.

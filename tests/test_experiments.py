@@ -85,6 +85,11 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   _run("train.py", "--config=C4", f"--data={tiny_data}", f"--workdir={run}", "--num_steps=4",
        "--eval_every=2", "--checkpoint_every=2", *TINY_MODEL, "--progress=false")
   assert (run / "metrics.jsonl").exists() and (run / "curves.png").exists()
+  # The voxel subdivision follows the dataset's grid (5 x 5: 0.35 m spacing).
+  from emdjax.data import config as data_config, voxel
+  from emdjax.eval import runs
+  exp, _, _ = runs.load_run(str(run))
+  assert exp.voxel.subdivide == voxel.subdivision_for(0.35, data_config.VoxelConfig()) > 5
   out = tmp_path / "results"
   _run("evaluate_prediction.py", f"--data={tiny_data}", f"--runs={run}", "--splits=test",
        f"--out={out}")

@@ -17,9 +17,10 @@ class VoxelConfig:
   occlusion: bool = False  # single top-down view (paper, Self-Occlusion)
   # Extra points per grid-cell edge sampled on the mesh (bilinear in each grid quad)
   # so that a coarse simulation grid still gives a closed surface; 0 disables. The
-  # default suits the 41 x 41 grid of a 1.4 m cloth (0.035 m -> 0.0117 m, below the
-  # 0.0156 m voxel height); ``voxel.subdivision_for`` gives it for other grids.
-  subdivide: int = 2
+  # default suits the default 21 x 21 grid of a 1.4 m cloth (0.07 m -> 0.0117 m,
+  # below the 0.0156 m voxel height); ``voxel.subdivision_for`` gives it for other
+  # grids, and ``trainer.train_on_dataset`` sets it from the dataset's grid.
+  subdivide: int = 5
 
   def __post_init__(self):
     if (not isinstance(self.shape, tuple) or len(self.shape) != 3 or

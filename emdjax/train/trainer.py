@@ -362,7 +362,8 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
   """``train`` on a generated dataset: the paper's sampler, its whole validation split.
 
   Args:
-    experiment: the configuration (``experiment.voxel`` decides what the net sees).
+    experiment: the configuration (``experiment.voxel`` decides what the net sees;
+      its ``subdivide`` is set from the dataset's grid).
     data_dir: a dataset written by ``emdjax.sim.generate`` (train and validation
       splits are used).
     workdir: run directory.
@@ -372,11 +373,20 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
   Returns:
     ``train``'s summary, plus ``num_val`` (validation examples).
   """
-  from emdjax.data import augment, dataset  # pylint: disable=g-import-not-at-top
+  from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
   from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
   augment_config = augment_config or data_config.AugmentConfig()
+  train_split = dataset.load(data_dir, "train")
+  # Hole-free voxel surfaces need mesh points denser than the dataset's grid: the
+  # subdivision follows the grid spacing of the first (flat) state, and is stored
+  # with the run's config.
+  first = np.asarray(train_split.vertices[0, 0], np.float64)
+  spacing = float(np.linalg.norm(first[1] - first[0]))
+  subdivide = voxel.subdivision_for(spacing, experiment.voxel)
+  experiment = dataclasses.replace(
+      experiment, voxel=dataclasses.replace(experiment.voxel, subdivide=subdivide))
   voxel_config = experiment.voxel
-  train_split = jax.device_put(dataset.load(data_dir, "train"))
+  train_split = jax.device_put(train_split)
   val_split = jax.device_put(dataset.load(data_dir, "validation"))
   num_val = augment.num_examples(val_split)
   val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
