@@ -65,6 +65,14 @@ def conv_output_shape(shape: Sequence[int], strides: Sequence[int]) -> tuple[int
   return tuple(-(-n // s) for n, s in zip(shape, strides))
 
 
+def _kernel_and_bias(module: nn.Module, in_features: int) -> tuple[jax.Array, jax.Array]:
+  """A 3x3x3 kernel ``U[-init_scale, init_scale]`` and a zero bias of ``module``."""
+  kernel = module.param("kernel", uniform(module.init_scale),
+                        (KERNEL,) * 3 + (in_features, module.features))
+  bias = module.param("bias", nn.initializers.zeros, (module.features,), jnp.float32)
+  return kernel, bias
+
+
 class PeriodicConv(nn.Module):
   """3x3x3 convolution, periodic in x and y, zero-padded in z ('SAME' sizes).
 
@@ -77,9 +85,7 @@ class PeriodicConv(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    kernel = self.param("kernel", uniform(self.init_scale),
-                        (KERNEL,) * 3 + (x.shape[-1], self.features))
-    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    kernel, bias = _kernel_and_bias(self, x.shape[-1])
     y = jax.lax.conv_general_dilated(periodic_pad(x), kernel, self.strides, "VALID",
                                      dimension_numbers=_DIMS)
     return y + bias
@@ -106,9 +112,7 @@ class PeriodicUpConv(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    kernel = self.param("kernel", uniform(self.init_scale),
-                        (KERNEL,) * 3 + (x.shape[-1], self.features))
-    bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+    kernel, bias = _kernel_and_bias(self, x.shape[-1])
     factors = tuple(-(-o // i) for o, i in zip(self.out_shape, x.shape[1:4]))
     if self.mode == "resize" or factors == (1, 1, 1):
       for axis, f in enumerate(factors):
