@@ -25,7 +25,6 @@ from absl import app, flags, logging
 from emdjax import configs, rng
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
-from emdjax.data import voxel
 from emdjax.eval import figures, planning, prediction, runs
 from emdjax.model import emd
 from emdjax.train import trainer
@@ -120,10 +119,9 @@ def main(argv):
           f"{nothing.errors.mean():.4f}  dataset actions {truth.errors.mean():.4f}  "
           f"({len(res.errors)} tasks, {res.plan_seconds / len(res.errors):.2f} s planning "
           f"per task)", flush=True)
-    observe = jax.jit(jax.vmap(lambda v: voxel.observe(v, exp.voxel)))
     figures.plan_rows(os.path.join(out, f"plans_{kind}.png"),
-                      np.asarray(observe(tasks.start_vertices)),
-                      np.asarray(observe(tasks.goal_vertices)), list(res.actions),
+                      np.asarray(planning.observe_batch(tasks.start_vertices, exp.voxel)),
+                      np.asarray(planning.observe_batch(tasks.goal_vertices, exp.voxel)), list(res.actions),
                       list(res.predicted), list(res.achieved), errors=list(res.errors))
     figures.search_progress(os.path.join(out, f"search_{kind}.png"), res.search_losses[0])
   with open(os.path.join(out, "report.json"), "w") as f:

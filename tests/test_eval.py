@@ -18,14 +18,7 @@ def test_binary_error_matches_numpy():
   # For binary states the binary error equals the MSE (paper, Results-Planning).
   other = (r.uniform(size=(32, 32, 16)) > 0.8).astype(np.float32)
   np.testing.assert_allclose(float(metrics.binary_error(other, target)),
-                             float(metrics.mse(other, target)), rtol=1e-6)
-
-
-def test_mse_clips_prediction():
-  target = np.zeros((2, 2, 2), np.float32)
-  pred = np.full((2, 2, 2), -1.0, np.float32)
-  assert float(metrics.mse(pred, target)) == 0.0
-  assert float(metrics.mse(np.full((2, 2, 2), 2.0), target)) == 1.0
+                             float(np.mean((other - target) ** 2)), rtol=1e-6)
 
 
 def test_summarize():

@@ -2,30 +2,13 @@
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-
-def mse(prediction: jax.typing.ArrayLike, target: jax.typing.ArrayLike) -> jax.Array:
-  """Mean squared error over the voxels of one state; prediction clipped to [0, 1].
-
-  Args:
-    prediction: [X, Y, Z] decoder output.
-    target: [X, Y, Z] binary voxels.
-  """
-  p = jnp.clip(jnp.asarray(prediction, jnp.float32), 0.0, 1.0)
-  return jnp.mean((p - jnp.asarray(target, jnp.float32)) ** 2)
+from emdjax.train import losses
 
 
-def binary_error(prediction: jax.typing.ArrayLike, target: jax.typing.ArrayLike) -> jax.Array:
-  """The paper's binary score: round both to {0, 1}, mean absolute difference.
-
-  For two binary states this equals their MSE (paper, Results-Planning).
-  """
-  p = jnp.round(jnp.clip(jnp.asarray(prediction, jnp.float32), 0.0, 1.0))
-  t = jnp.round(jnp.clip(jnp.asarray(target, jnp.float32), 0.0, 1.0))
-  return jnp.mean(jnp.abs(p - t))
+# One definition of the paper's binary score, shared with training's Table 3 metrics.
+binary_error = losses.binary_error
 
 
 def summarize(values) -> dict[str, float]:

@@ -14,6 +14,7 @@ uses the full ones, as the paper's Table 6).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Callable
 
@@ -45,8 +46,11 @@ class KindResult:
   search_losses: np.ndarray | None = None  # [K, I, T] of the first plan
 
 
-def _voxels_fn(voxel_config: data_config.VoxelConfig):
-  return jax.jit(jax.vmap(lambda v: voxel.observe(v, voxel_config)))
+@functools.partial(jax.jit, static_argnums=1)
+def observe_batch(vertices: jax.typing.ArrayLike,
+                  voxel_config: data_config.VoxelConfig) -> jax.Array:
+  """``voxel.observe`` of a batch ``[B, V, 3]`` -> ``[B, X, Y, Z]``; one compile per config."""
+  return jax.vmap(voxel.observe, in_axes=(0, None))(vertices, voxel_config)
 
 
 def _errors(achieved: np.ndarray, goals: np.ndarray) -> np.ndarray:
@@ -67,16 +71,14 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
     key: planning key; round ``t`` uses ``fold_in(key, t)``, task ``k`` a split of it.
   """
   n = int(tasks.actions.shape[1])
-  observe = _voxels_fn(voxel_config)
   score_config = dataclasses.replace(voxel_config, occlusion=False)
-  score = _voxels_fn(score_config)
   states = np.asarray(tasks.start_vertices, np.float32)
-  goal_in = observe(jnp.asarray(tasks.goal_vertices))
+  goal_in = observe_batch(jnp.asarray(tasks.goal_vertices), voxel_config)
   k = states.shape[0]
   executed, predicted, plan_seconds, first_losses = [], [], 0.0, None
   for t in range(n):
     keys = jax.random.split(rng.step_key(key, t), k)
-    start_in = observe(jnp.asarray(states))
+    start_in = observe_batch(jnp.asarray(states), voxel_config)
     t0 = time.perf_counter()
     result = planner.plan_batch(model, params, start_in, goal_in, n - t, keys, plan_config)
     jax.block_until_ready(result.plan)
@@ -89,8 +91,8 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
     predicted.append(np.asarray(one_step)[:, 0])
     executed.append(first)
     states = np.asarray(batch_step(states, first), np.float32)
-  achieved = np.asarray(score(jnp.asarray(states)))
-  goals = np.asarray(score(jnp.asarray(tasks.goal_vertices)))
+  achieved = np.asarray(observe_batch(jnp.asarray(states), score_config))
+  goals = np.asarray(observe_batch(jnp.asarray(tasks.goal_vertices), score_config))
   return KindResult(errors=_errors(achieved, goals), achieved=achieved,
                     actions=np.stack(executed, 1), predicted=np.stack(predicted, 1),
                     plan_seconds=plan_seconds, search_losses=first_losses)
@@ -99,21 +101,21 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
 def execute_actions(tasks: tasks_lib.Tasks, actions: np.ndarray, batch_step: BatchStep,
                     voxel_config: data_config.VoxelConfig) -> KindResult:
   """Executes given actions [K, n, 6] open loop and scores the outcome (baselines)."""
-  score = _voxels_fn(dataclasses.replace(voxel_config, occlusion=False))
+  score_config = dataclasses.replace(voxel_config, occlusion=False)
   states = np.asarray(tasks.start_vertices, np.float32)
   for t in range(actions.shape[1]):
     states = np.asarray(batch_step(states, np.asarray(actions[:, t], np.float32)), np.float32)
-  achieved = np.asarray(score(jnp.asarray(states)))
-  goals = np.asarray(score(jnp.asarray(tasks.goal_vertices)))
+  achieved = np.asarray(observe_batch(jnp.asarray(states), score_config))
+  goals = np.asarray(observe_batch(jnp.asarray(tasks.goal_vertices), score_config))
   return KindResult(errors=_errors(achieved, goals), achieved=achieved,
                     actions=np.asarray(actions, np.float32))
 
 
 def do_nothing(tasks: tasks_lib.Tasks, voxel_config: data_config.VoxelConfig) -> KindResult:
   """Baseline: the start state itself scored against the goal."""
-  score = _voxels_fn(dataclasses.replace(voxel_config, occlusion=False))
-  achieved = np.asarray(score(jnp.asarray(tasks.start_vertices)))
-  goals = np.asarray(score(jnp.asarray(tasks.goal_vertices)))
+  score_config = dataclasses.replace(voxel_config, occlusion=False)
+  achieved = np.asarray(observe_batch(jnp.asarray(tasks.start_vertices), score_config))
+  goals = np.asarray(observe_batch(jnp.asarray(tasks.goal_vertices), score_config))
   k, n = tasks.actions.shape[:2]
   return KindResult(errors=_errors(achieved, goals), achieved=achieved,
                     actions=np.zeros((k, 0, 6), np.float32))

@@ -17,7 +17,6 @@ from emdjax import configs, rng
 from emdjax.data import config as data_config
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
-from emdjax.data import voxel
 from emdjax.eval import figures, paper, planning, prediction, runs, tables
 from emdjax.model import emd
 
@@ -148,11 +147,11 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
 
 def _plan_figures(figure_dir, row, kind, exp, tasks, out, num):
   m = min(num, len(out.errors))
-  observe = jax.jit(jax.vmap(lambda v: voxel.observe(v, exp.voxel)))
   tag = row.replace("*", "star")
   figures.plan_rows(os.path.join(figure_dir, f"plans_{tag}_{kind}.png"),
-                    np.asarray(observe(tasks.start_vertices[:m])),
-                    np.asarray(observe(tasks.goal_vertices[:m])), list(out.actions[:m]),
+                    np.asarray(planning.observe_batch(tasks.start_vertices[:m], exp.voxel)),
+                    np.asarray(planning.observe_batch(tasks.goal_vertices[:m], exp.voxel)),
+                    list(out.actions[:m]),
                     list(out.predicted[:m]), list(out.achieved[:m]), errors=list(out.errors[:m]))
   figures.search_progress(os.path.join(figure_dir, f"search_{tag}_{kind}.png"),
                           out.search_losses[0], title=f"{row} {kind}: first plan's search")
@@ -196,15 +195,14 @@ def plan_times(workdirs, data: str, modes_for, lengths=(1, 2, 3), count: int = 2
   for workdir in workdirs:
     exp, params, _ = runs.load_run(workdir)
     model = emd.make_model(exp.model)
-    observe = jax.jit(jax.vmap(lambda v: voxel.observe(v, exp.voxel)))
     for mode in modes_for(exp):
       row = exp.name + ("*" if mode == "voxel" else "")
       pc = dataclasses.replace(exp.plan, mode=mode)
       for n in lengths:
         n_seq = test.vertices.shape[0]
         idx = np.arange(count) % n_seq
-        starts = observe(jax.numpy.asarray(test.vertices[idx, 0]))
-        goals = observe(jax.numpy.asarray(test.vertices[idx, n]))
+        starts = planning.observe_batch(np.asarray(test.vertices[idx, 0]), exp.voxel)
+        goals = planning.observe_batch(np.asarray(test.vertices[idx, n]), exp.voxel)
         key = rng.step_key(rng.stream(seed, "plan"), 100 + n)
         jax.block_until_ready(planner.plan(model, params, starts[0], goals[0], n, key, pc).plan)
         times = []
@@ -236,8 +234,9 @@ def times_rows(times: dict) -> list[list]:
 
 # ------------------------------------------------------------------- writing
 
-PREDICTION_NOTES = ["All augmentation except failure-to-grasp, as the paper's scores; "
-                    "predictions clipped to [0, 1]. Paper: Arnold & Yamazaki 2019, Table 3 "
+PREDICTION_NOTES = ["All augmentation except failure-to-grasp, as the paper's scores. MSE "
+                    "is on the raw decoder output (as loss_s); the binary error rounds the "
+                    "output clipped to [0, 1]. Paper: Arnold & Yamazaki 2019, Table 3 "
                     "(Blender data)."]
 
 PLANNING_NOTES = ["Baselines: 'do nothing' scores the start state, 'random plan' executes a "
