@@ -142,6 +142,7 @@ _PLAN_LENGTHS = flags.DEFINE_list("plan_lengths", ["1", "2", "3"], "plan: plan l
 _PLAN_BATCH = flags.DEFINE_list("plan_batch", ["64", "256"], "plan: tasks per plan_batch call")
 _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode "
                           "(default: the configuration's)")
+_PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
 _PAPER_STEPS = 1_250_000
 
 
@@ -212,6 +213,95 @@ def train_task() -> list[dict]:
   return rows
 
 
+def _per_call_ms(fn, args, k: int, repeats: int) -> float:
+  """Median milliseconds of one ``fn(*args)`` (``k`` chained calls in one program,
+  each input perturbed by the loop index so none is hoisted or shared)."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+
+  def loop(args):
+    def body(i, acc):
+      moved = jax.tree.map(lambda x: x + (1e-7 * i).astype(x.dtype) if jnp.issubdtype(
+          x.dtype, jnp.floating) else x, args)
+      out = fn(*moved)
+      return acc + sum(jnp.sum(l.astype(jnp.float32)) for l in jax.tree.leaves(out))
+    return jax.lax.fori_loop(0, k, body, jnp.float32(0))
+
+  run = jax.jit(loop)
+  _, times = _timed(lambda r: run(args), repeats)
+  return 1e3 * float(np.median(times)) / k
+
+
+def train_parts_task() -> list[dict]:
+  """Where a C4 training step's time goes: each module's forward + backward (f32 and
+  bf16), the sampler, the whole gradient computation, and whole steps per unroll."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  from emdjax import configs, rng  # pylint: disable=g-import-not-at-top
+  from emdjax.data import augment, voxel  # pylint: disable=g-import-not-at-top
+  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
+  from emdjax.train import losses, trainer  # pylint: disable=g-import-not-at-top
+  e = configs.experiment(_CONFIG.value)
+  grid = int(_GRID.value[0])
+  vc = dataclasses.replace(e.voxel, subdivide=voxel.subdivision_for(
+      SimConfig(grid=grid).spacing, e.voxel))
+  ac = data_config.AugmentConfig(batch_size=_BATCH.value)
+  split = _synthetic_split(grid, 2000, _SEED.value)
+  key = jax.random.key(_SEED.value)
+  batch = jax.jit(augment.sample_batch, static_argnums=(2, 3))(key, split, vc, ac)
+  params = emd.init(rng.stream(_SEED.value, "init"), e.model)
+  k, reps = _PARTS_K.value, max(_REPEATS.value, 3)
+  device = jax.devices()[0].device_kind
+  rows = []
+
+  def add(part, ms, **extra):
+    rows.append({"task": "train_parts", "part": part, "ms": ms, "batch_size": ac.batch_size,
+                 "device": device, **extra})
+    print(json.dumps(rows[-1]), flush=True)
+
+  add("sample_batch", _per_call_ms(
+      lambda kk: augment.sample_batch(jax.random.wrap_key_data(kk.astype(jnp.uint32)), split,
+                                      vc, ac),
+      (jax.random.key_data(key).astype(jnp.float32),), k, reps))
+  mc = e.model
+  enc = lambda p, s: jax.vmap(emd.encode, (None, 0, None))(p, s, mc)
+  man = lambda p, c, a: jax.vmap(emd.manipulate, (None, 0, 0, None))(p, c, a, mc)
+  dec = lambda p, c: jax.vmap(emd.decode, (None, 0, None))(p, c, mc)
+  c = enc(params, batch.s_before)
+  vg = lambda f: jax.grad(lambda *a: jnp.sum(f(*a)), argnums=(0, 1))
+  for dtype in (jnp.float32, jnp.bfloat16):
+    cast = lambda t: jax.tree.map(lambda x: x.astype(dtype), t)
+    p, sb, cc, act = cast(params), cast(batch.s_before), cast(c), cast(batch.action)
+    name = jnp.dtype(dtype).name
+    add("encoder fwd", _per_call_ms(enc, (p, sb), k, reps), dtype=name)
+    add("encoder fwd+bwd", _per_call_ms(vg(enc), (p, sb), k, reps), dtype=name)
+    sb2 = jnp.concatenate([sb, sb])
+    add("encoder fwd+bwd, 2x batch", _per_call_ms(vg(enc), (p, sb2), k, reps), dtype=name)
+    add("manipulator fwd+bwd", _per_call_ms(vg(man), (p, cc, act), k, reps), dtype=name)
+    for mode in ("transpose", "resize"):
+      mcm = dataclasses.replace(mc, upsample=mode)
+      dm = lambda p, c, mcm=mcm: jax.vmap(emd.decode, (None, 0, None))(p, c, mcm)
+      add(f"decoder fwd+bwd ({mode})", _per_call_ms(vg(dm), (p, cc), k, reps), dtype=name)
+  names = losses.loss_names(e.train)
+  add("loss_grads (all losses)", _per_call_ms(
+      lambda p, b: losses.loss_grads(p, b, mc, names)[1], (params, batch), k, reps))
+  for unroll in (1, 4):
+    tc = dataclasses.replace(e.train, scan_unroll=unroll)
+    run = trainer.make_train_steps(mc, tc, lambda d, kk: augment.sample_batch(kk, d, vc, ac),
+                                   200)
+    state = [trainer.init_state(mc, tc)]
+
+    def call(_):
+      state[0], out = run(state[0], split)
+      return out
+
+    first, times = _timed(call, reps)
+    add("train step (sampling + grads + update)", 1e3 * float(np.median(times)) / 200,
+        scan_unroll=unroll, first_call_s=first)
+  return rows
+
+
 def plan_task() -> list[dict]:
   """Plan latency per length (one task) and plan_batch throughput, with FLOP counts."""
   import jax  # pylint: disable=g-import-not-at-top
@@ -270,7 +360,8 @@ def _table(rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
-TASKS = {"sim": sim_task, "train": train_task, "plan": plan_task}
+TASKS = {"sim": sim_task, "train": train_task, "train_parts": train_parts_task,
+         "plan": plan_task}
 
 
 

@@ -44,6 +44,9 @@ _FEATURES = flags.DEFINE_list("features", None, "encoder feature maps (small tes
 _M_LAYERS = flags.DEFINE_integer("m_layers", None, "layers of M (Table 1 count)")
 _VOXEL_SHAPE = flags.DEFINE_list("voxel_shape", None, "voxel grid X,Y,Z (model and data)")
 _PROGRESS = flags.DEFINE_boolean("progress", True, "show a progress bar")
+_UNROLL = flags.DEFINE_integer("scan_unroll", None, "lax.scan unroll of a call's steps")
+_TIME_LIMIT = flags.DEFINE_float("time_limit_s", None, "stop cleanly (validate, checkpoint) "
+                                 "after this many seconds; rerun to resume")
 
 
 def _replace(obj, **changes):
@@ -59,7 +62,7 @@ def build_experiment(name: str):
   train = _replace(e.train, num_steps=_NUM_STEPS.value, eval_every=_EVAL_EVERY.value,
                    log_every=_LOG_EVERY.value, checkpoint_every=_CKPT_EVERY.value,
                    steps_per_call=_STEPS_PER_CALL.value, patience=_PATIENCE.value,
-                   learning_rate=_LR.value, seed=_SEED.value)
+                   learning_rate=_LR.value, seed=_SEED.value, scan_unroll=_UNROLL.value)
   return dataclasses.replace(e, model=model, train=train,
                              voxel=_replace(e.voxel, shape=shape))
 
@@ -77,7 +80,8 @@ def main(argv):
         f"device {jax.devices()[0].platform}", flush=True)
   try:
     summary = trainer.train_on_dataset(e, _DATA.value, _WORKDIR.value, augment_config,
-                                       progress=_PROGRESS.value)
+                                       progress=_PROGRESS.value,
+                                       time_limit_s=_TIME_LIMIT.value)
   except trainer.TrainingDiverged as err:
     print(f"error: {err}", file=sys.stderr)
     return 1

@@ -1,71 +1,80 @@
 #!/usr/bin/env bash
 # The full-scale run on one GPU machine, against a wall-clock deadline:
-#   1. generate the default dataset (2,900 sequences) with the MJX warp backend,
-#   2. train C4 until the deadline leaves only the evaluation time,
-#   3. Table 3 (prediction), Tables 4/5 (closed-loop planning, plan latency).
+#   1. generate the default dataset (2,900 sequences) with the MJX warp backend, and
+#      pack a float16 copy of it in files of <= 15 MiB (to bring it home),
+#   2. train C4 until the deadline leaves only the evaluation time (clean stop:
+#      validated and checkpointed, resumable),
+#   3. Table 3 (prediction), Tables 4/5 (closed-loop planning executed in MJX, plan
+#      times), then, while time is left, the planner comparison and the region goal.
 # Usage (from the repo root, with mujoco/mjx/warp importable):
-#   DEADLINE_S=1000 WORK=/tmp/emdjax_gpu scripts/gpu_pipeline.sh
-# Everything goes to $WORK (logs, dataset, run, results/); $WORK/DONE marks the end.
+#   DEADLINE_S=1400 WORK=/tmp/emdjax_gpu scripts/gpu_pipeline.sh
+# Everything goes to $WORK (logs, dataset, run, results/, export/); $WORK/DONE marks
+# the end. A Warp kernel cache carried as .warpcache/warp_cache.tgz.* is restored
+# first (it skips ~330 s of kernel builds), and this machine's is saved to
+# $WORK/export/warp/ after generation.
 set -u
 WORK=${WORK:-/tmp/emdjax_gpu}
-DEADLINE_S=${DEADLINE_S:-1000}
-EVAL_RESERVE_S=${EVAL_RESERVE_S:-240}
+DEADLINE_S=${DEADLINE_S:-1400}
+EVAL_RESERVE_S=${EVAL_RESERVE_S:-330}
 BATCH=${BATCH:-725}
-PER_KIND=${PER_KIND:-20}
+PER_KIND=${PER_KIND:-30}
 start=$(date +%s)
 deadline=$((start + DEADLINE_S))
-mkdir -p "$WORK/results"
+mkdir -p "$WORK/results" "$WORK/export"
 export PYTHONUNBUFFERED=1
 log() { echo "[$(( $(date +%s) - start ))s] $*" | tee -a "$WORK/pipeline.log"; }
-py() { python3 "$@"; }
+left() { echo $(( deadline - $(date +%s) )); }
 
 log "device: $(nvidia-smi -L 2>/dev/null | head -1)"
-# A Warp kernel cache carried from an earlier machine skips ~330 s of kernel builds.
-if [ -f "${WARP_CACHE_IN:-.warpcache/warp_cache.tgz}" ]; then
-  mkdir -p ~/.cache && tar xzf "${WARP_CACHE_IN:-.warpcache/warp_cache.tgz}" -C ~/.cache
-  log "restored the Warp kernel cache"
+if ls .warpcache/warp_cache.tgz.* >/dev/null 2>&1; then
+  mkdir -p ~/.cache && cat .warpcache/warp_cache.tgz.* | tar xzf - -C ~/.cache && \
+    log "restored the Warp kernel cache"
 fi
+
 log "generate: batch $BATCH"
-py experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
+python3 experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
    --progress=false > "$WORK/results/generate.log" 2>&1
 log "generate rc=$? $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
-# Save the Warp kernel cache (bring it back under $OUT, carry it as .warpcache/).
-tar czf "$WORK/warp_cache.tgz" -C ~/.cache warp 2>/dev/null && \
-  log "Warp cache saved: $(du -h "$WORK/warp_cache.tgz" | cut -f1)"
+mkdir -p "$WORK/export/warp"
+tar czf - -C ~/.cache warp 2>/dev/null | split -b 15M - "$WORK/export/warp/warp_cache.tgz."
+log "Warp cache saved: $(du -sh "$WORK/export/warp" | cut -f1)"
+python3 experiments/pack_dataset.py --src="$WORK/data" --dst="$WORK/export/dataset" \
+   > "$WORK/results/pack.log" 2>&1
+log "pack rc=$? $(du -sh "$WORK/export/dataset" 2>/dev/null | cut -f1)"
 
-left=$((deadline - $(date +%s) - EVAL_RESERVE_S))
-[ $left -lt 60 ] && left=60
-log "train C4 for ${left}s"
-timeout --signal=INT "$left" python3 experiments/train.py --config=C4 --data="$WORK/data" \
-   --workdir="$WORK/runs/C4" --eval_every=5000 --checkpoint_every=5000 --log_every=1000 \
+budget=$(( $(left) - EVAL_RESERVE_S ))
+[ $budget -lt 60 ] && budget=60
+log "train C4 for ${budget}s"
+python3 experiments/train.py --config=C4 --data="$WORK/data" --workdir="$WORK/runs/C4" \
+   --eval_every=2500 --checkpoint_every=2500 --log_every=500 --time_limit_s="$budget" \
    --progress=false > "$WORK/results/train.log" 2>&1
-log "train rc=$? $(tail -n 2 "$WORK/results/train.log" | tr '\n' ' ')"
+log "train rc=$? $(tail -n 1 "$WORK/results/train.log")"
 cp "$WORK/runs/C4/metrics.jsonl" "$WORK/runs/C4/curves.png" "$WORK/results/" 2>/dev/null
 
 log "evaluate prediction"
-py experiments/evaluate_prediction.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+python3 experiments/evaluate_prediction.py --data="$WORK/data" --runs="$WORK/runs/C4" \
    --splits=test,train --out="$WORK/results" > "$WORK/results/eval_prediction.log" 2>&1
 log "evaluate prediction rc=$?"
 
-log "plan benchmark"
-py experiments/benchmark.py --task=plan --workdir="$WORK/runs/C4" --plan_batch=64,256 \
-   --repeats=5 --out="$WORK/results/bench_plan.json" > "$WORK/results/bench_plan.log" 2>&1
-py experiments/benchmark.py --task=plan --workdir="$WORK/runs/C4" --mode=voxel \
-   --plan_batch=64 --repeats=5 --out="$WORK/results/bench_plan_voxel.json" \
-   >> "$WORK/results/bench_plan.log" 2>&1
-log "plan benchmark rc=$?"
-
-log "evaluate planning ($PER_KIND per kind, C MuJoCo on the host's CPUs)"
-py experiments/evaluate_planning.py --data="$WORK/data" --runs="$WORK/runs/C4" \
-   --planners=latent,voxel --splits=test --per_kind="$PER_KIND" --backend=cpu \
-   --out="$WORK/results" > "$WORK/results/eval_planning.log" 2>&1
+log "evaluate planning ($PER_KIND per kind, executed in MJX warp)"
+python3 experiments/evaluate_planning.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+   --planners=latent,voxel --splits=test --per_kind="$PER_KIND" --backend=mjx \
+   --batch_size="$PER_KIND" --out="$WORK/results" > "$WORK/results/eval_planning.log" 2>&1
 log "evaluate planning rc=$?"
 
-if [ $(( deadline - $(date +%s) )) -gt 90 ]; then
-  log "train benchmark"
-  py experiments/benchmark.py --task=train --steps_per_call=200 --repeats=3 \
-     --out="$WORK/results/bench_train.json" > "$WORK/results/bench_train.log" 2>&1
-  log "train benchmark rc=$?"
+if [ -f experiments/compare_planners.py ] && [ "$(left)" -gt 150 ]; then
+  log "compare planners"
+  python3 experiments/compare_planners.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+     --per_kind="$PER_KIND" --backend=mjx --batch_size="$PER_KIND" --out="$WORK/results" \
+     > "$WORK/results/compare_planners.log" 2>&1
+  log "compare planners rc=$?"
+fi
+if [ -f experiments/region_goal.py ] && [ "$(left)" -gt 60 ]; then
+  log "region goal"
+  python3 experiments/region_goal.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+     --backend=mjx --batch_size=1 --steps=1 --out="$WORK/results/region_goal" \
+     > "$WORK/results/region_goal.log" 2>&1
+  log "region goal rc=$?"
 fi
 log "done"
 touch "$WORK/DONE"

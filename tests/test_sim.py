@@ -178,14 +178,30 @@ def test_mjx_overflow_is_flagged():
   flat = cloth.flat_vertices(cfg)
   acts = np.array([[-0.7, -0.7, -0.7, -0.7, 0.1, 0.0]])
   sim = backends.make_simulator(cfg, "mjx", batch_size=1, naconmax_per_world=2,
-                                raise_on_overflow=False)
+                                raise_on_overflow=False, grow_on_overflow=False)
   res = sim.simulate(flat[None], acts)
   assert res.overflow[0] and res.diverged[0]
-  strict = backends.make_simulator(cfg, "mjx", batch_size=1, naconmax_per_world=2)
+  assert sim.peak_usage["naconmax"] == 2 and sim.peak_usage["nacon"] >= 2
+  strict = backends.make_simulator(cfg, "mjx", batch_size=1, naconmax_per_world=2,
+                                   grow_on_overflow=False)
   with pytest.raises(RuntimeError, match="MJX buffer overflow"):
     strict.simulate(flat[None], acts)
+  # Growing (the default) reruns the batch with buffers sized from that demand and
+  # gives the result of a run whose buffers were large enough from the start.
+  grow = backends.make_simulator(cfg, "mjx", batch_size=1, naconmax_per_world=2,
+                                 grow_factor=4.0)
+  with pytest.warns(RuntimeWarning, match="rerunning the batch"):
+    got = grow.simulate(flat[None], acts)
+  assert not got.overflow[0]
+  assert grow.naconmax_per_world >= 4 and grow.peak_usage["naconmax"] > 2
+  big = backends.make_simulator(cfg, "mjx", batch_size=1,
+                                naconmax_per_world=grow.naconmax_per_world)
+  np.testing.assert_allclose(got.vertices, big.simulate(flat[None], acts).vertices,
+                             atol=1e-6)
   with pytest.raises(ValueError, match="batch_size"):
     backends.make_simulator(cfg, "mjx")
+  with pytest.raises(ValueError, match="grow_factor"):
+    backends.make_simulator(cfg, "mjx", batch_size=1, grow_factor=1.0)
 
 
 class _FakeSimulator:

@@ -153,3 +153,25 @@ def test_sgd_optimizer_for_c7():
   step = trainer.make_train_step(TINY, e.train)
   new, _ = step(state, sheet_sample(SHEET, jax.random.key(0)))
   assert int(new.step) == 1
+
+
+def test_time_limit_stops_cleanly_and_resumes(tmp_path):
+  # A zero time limit stops after the first call: validated, checkpointed, resumable.
+  e = _experiment(num_steps=20, eval_every=20, checkpoint_every=20)
+  summary = trainer.train(e, sheet_sample, SHEET, VAL, str(tmp_path), progress=False,
+                          time_limit_s=0.0)
+  assert summary["stopped_early"] and summary["step"] == 10
+  _, meta = checkpoint.load_params(str(tmp_path), "last")
+  assert meta["step"] == 10 and meta["best_step"] == 10
+  summary = trainer.train(e, sheet_sample, SHEET, VAL, str(tmp_path), progress=False)
+  assert summary["step"] == 20 and not summary["stopped_early"]
+
+
+def test_scan_unroll_gives_the_same_numbers(tmp_path):
+  a = _experiment(num_steps=10)
+  b = _experiment(num_steps=10, scan_unroll=5)
+  trainer.train(a, sheet_sample, SHEET, VAL, str(tmp_path / "a"), progress=False)
+  trainer.train(b, sheet_sample, SHEET, VAL, str(tmp_path / "b"), progress=False)
+  pa, _ = checkpoint.load_params(str(tmp_path / "a"), "last")
+  pb, _ = checkpoint.load_params(str(tmp_path / "b"), "last")
+  jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=1e-6), pa, pb)

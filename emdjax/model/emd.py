@@ -71,8 +71,32 @@ class Decoder(nn.Module):
     return x[..., 0]
 
 
+class _DenseParams(nn.Module):
+  """The parameters of one ``nn.Dense`` layer (same names: ``kernel``, ``bias``),
+  returned instead of applied, so M can merge two of them into one matmul."""
+
+  features: int
+  init_scale: float
+  use_bias: bool = True
+
+  @nn.compact
+  def __call__(self, in_features: int) -> tuple[jax.Array, jax.Array | None]:
+    kernel = self.param("kernel", layers.uniform(self.init_scale),
+                        (in_features, self.features), jnp.float32)
+    bias = (self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+            if self.use_bias else None)
+    return kernel, bias
+
+
 class Manipulator(nn.Module):
-  """M: ``[N, latent]``, ``[N, action]`` -> ``[N, latent]`` (before discretization)."""
+  """M: ``[N, latent]``, ``[N, action]`` -> ``[N, latent]`` (before discretization).
+
+  Layer ``k`` holds ``state_k`` (kernel from ``[blue | green]``, bias) and
+  ``action_k`` (kernel from the action, no bias), and computes both products as one
+  matmul of ``[blue | green | action]`` with the stacked kernels: one GEMM per layer
+  instead of two (and one instead of two in the backward pass), which is what bounds
+  the planner's latency (BUILD_NOTES.md, Appendix D).
+  """
 
   config: ModelConfig
 
@@ -85,11 +109,13 @@ class Manipulator(nn.Module):
     for k in range(num):
       width = size if k == num - 1 else 2 * size
       inputs = blue if green is None else jnp.concatenate([blue, green], axis=-1)
-      z = nn.Dense(width, kernel_init=layers.uniform(cfg.m_init), name=f"state_{k}")(inputs)
+      kernel, bias = _DenseParams(width, cfg.m_init, name=f"state_{k}")(inputs.shape[-1])
       if k == 0 or cfg.action_every_layer:
-        z = z + nn.Dense(width, use_bias=False, kernel_init=layers.uniform(cfg.action_init),
-                         name=f"action_{k}")(action)
-      a = jnp.tanh(z)
+        k_act, _ = _DenseParams(width, cfg.action_init, use_bias=False,
+                                name=f"action_{k}")(action.shape[-1])
+        inputs = jnp.concatenate([inputs, action.astype(inputs.dtype)], axis=-1)
+        kernel = jnp.concatenate([kernel, k_act], axis=0)
+      a = jnp.tanh(inputs @ kernel + bias)
       blue = blue + a[..., :size] if cfg.residual else a[..., :size]
       green = a[..., size:]
     return blue

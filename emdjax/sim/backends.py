@@ -164,6 +164,8 @@ class CpuSimulator:
 # Overflow bits of MuJoCo Warp's Data.overflow that mean a result is corrupt (buffer
 # overflows); the solver's iteration-limit bits (1 << 9, 1 << 10) are not errors.
 _BUFFER_OVERFLOW_BITS = (1 << 9) - 1
+_ROW_BITS = (1 << 0) | (1 << 1)  # nefc > njmax, njmax_nnz
+_CONTACT_BITS = (1 << 2) | (1 << 3) | (1 << 4)  # broadphase, narrowphase, CCD
 
 
 class MjxSimulator:
@@ -184,6 +186,14 @@ class MjxSimulator:
   first full dataset run on an H100 (21 x 21, 725 worlds) overflowed the broadphase
   at 2.5 V contacts per world once folded, multi-layer states appeared, so the
   default is 6 V contacts and 8 V rows (BUILD_NOTES.md, "GPU run").
+
+  Growing buffers (``grow_on_overflow``, default on): every step records the peak
+  demand of the pooled contact counters (``ncollision``, ``nacon``) and of the
+  per-world rows (``nefc``). A batch that overflowed is run again from its start
+  with the overflowing buffer grown by ``grow_factor`` (at least to that factor of
+  its peak; only XLA retraces, the Warp kernels are shape-generic and are not
+  rebuilt), at most ``max_regrow`` times. ``peak_usage`` holds the last batch's
+  peaks and capacities (the generator records the largest in its metadata).
   """
 
   backend = "mjx"
@@ -191,7 +201,8 @@ class MjxSimulator:
   def __init__(self, config: SimConfig, batch_size: int | None = None,
                naconmax_per_world: int | None = None, njmax: int | None = None,
                chunk_steps: int | None = None, raise_on_overflow: bool = True,
-               compiler_options: dict | None = None):
+               compiler_options: dict | None = None, grow_on_overflow: bool = True,
+               grow_factor: float = 2.0, max_regrow: int = 3):
     import jax  # pylint: disable=g-import-not-at-top
     from mujoco import mjx  # pylint: disable=g-import-not-at-top
 
@@ -208,7 +219,15 @@ class MjxSimulator:
                         ("njmax", self.njmax), ("chunk_steps", self.chunk_steps)):
       if not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if not grow_factor > 1:
+      raise ValueError(f"grow_factor must be > 1, got {grow_factor!r}")
+    if not isinstance(max_regrow, int) or max_regrow < 0:
+      raise ValueError(f"max_regrow must be an integer >= 0, got {max_regrow!r}")
     self.raise_on_overflow = raise_on_overflow
+    self.grow_on_overflow = grow_on_overflow
+    self.grow_factor = float(grow_factor)
+    self.max_regrow = max_regrow
+    self.peak_usage: dict[str, int] = {}
     self.model = cloth.build_model(config)
     # MuJoCo Warp refuses the flag (it never auto-resets a world anyway).
     self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
@@ -224,15 +243,15 @@ class MjxSimulator:
     # arguments across calls compiles the program twice (measured).
     self.device = jax.devices()[0]
     self.mjx_model = jax.device_put(mx.replace(opt=opt), self.device)
-    naconmax = self.naconmax_per_world * batch_size
     mj_model = self.model
 
-    def init(qpos):
-      d = mjx.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=self.njmax)
+    def init(qpos, naconmax, njmax):
+      d = mjx.make_data(mj_model, impl="warp", naconmax=naconmax, njmax=njmax)
       return d.replace(qpos=qpos, qvel=qpos * 0)
 
     opts = {} if compiler_options is None else {"compiler_options": compiler_options}
-    self._init = jax.jit(jax.vmap(init), **opts)
+    self._init = jax.jit(jax.vmap(init, in_axes=(0, None, None)), static_argnums=(1, 2),
+                         **opts)
     self._advance = jax.jit(self._advance_impl, donate_argnums=(1,), **opts)
     self.compiled = False
 
@@ -247,7 +266,7 @@ class MjxSimulator:
     step = jax.vmap(mjx.step, in_axes=(None, 0))
 
     def body(carry, j):
-      d, overflow = carry
+      d, overflow, peak = carry
       k = k0 + j
       offset, vel = manip.pin_targets(k.astype(start.dtype), disp, self.config, xp=jnp)
       moving = pinned & (k < move)[:, None]
@@ -260,13 +279,17 @@ class MjxSimulator:
       bits = jnp.reshape(new._impl.overflow,  # pylint: disable=protected-access
                          (new.qpos.shape[0], -1))[:, 0].astype(jnp.int32)
       overflow = overflow | jnp.where(active[:, 0], bits & _BUFFER_OVERFLOW_BITS, 0)
-      return (new, overflow), None
+      impl = new._impl  # pylint: disable=protected-access
+      demand = jnp.stack([jnp.max(impl.ncollision), jnp.max(impl.nacon),
+                          jnp.max(jnp.where(active[:, 0], impl.nefc, 0))]).astype(jnp.int32)
+      return (new, overflow, jnp.maximum(peak, demand)), None
 
     carry, _ = jax.lax.scan(body, carry, jnp.arange(self.chunk_steps))
     return carry
 
   def simulate(self, vertices, actions) -> SimResult:
-    """See ``Simulator.simulate``; inputs of at most ``batch_size`` worlds."""
+    """See ``Simulator.simulate``; more than ``batch_size`` worlds run as several
+    consecutive batches."""
     import jax  # pylint: disable=g-import-not-at-top
     import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
 
@@ -275,7 +298,9 @@ class MjxSimulator:
     b, v = plan.pinned.shape
     n = self.batch_size
     if b > n:
-      raise ValueError(f"got {b} worlds, more than this simulator's batch_size {n}")
+      # More worlds than one compiled batch: consecutive batches, results in order.
+      parts = [self.simulate(vertices[i:i + n], actions[i:i + n]) for i in range(0, b, n)]
+      return SimResult(*(np.concatenate(f) for f in zip(*parts)))
     pad = n - b
     start = np.zeros((n, v, 3))
     start[:b] = plan.vertices - self.rest
@@ -291,25 +316,69 @@ class MjxSimulator:
                 jnp.asarray(disp, f), jnp.asarray(move, jnp.int32),
                 jnp.asarray(total, jnp.int32))
     schedule = jax.device_put(schedule, self.device)
-    carry = jax.device_put((self._init(schedule[0]), jnp.zeros(n, jnp.int32)), self.device)
-    for k0 in range(0, int(total.max(initial=0)), self.chunk_steps):
+    for attempt in range(self.max_regrow + 1):
+      qpos, qvel, bits, peak = self._run(schedule, int(total.max(initial=0)))
+      bits = bits[:b]
+      overflow = bits != 0
+      if not overflow.any() or not self.grow_on_overflow or attempt == self.max_regrow:
+        break
+      self._grow(bits, peak)
+    qpos = qpos[:b].reshape(b, v, 3)
+    qvel = qvel[:b].reshape(b, v, 3)
+    if overflow.any() and self.raise_on_overflow:
+      raise RuntimeError(
+          f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits))}) in "
+          f"worlds {np.nonzero(overflow)[0][:10]}; peak demand {self.peak_usage}; raise "
+          f"naconmax_per_world ({self.naconmax_per_world}) or njmax ({self.njmax})")
+    speeds = np.linalg.norm(qvel, axis=-1).max(axis=1)
+    steps = plan.total_steps.copy()
+    return _checks(c, plan, qpos + self.rest, speeds, np.zeros(b, bool), overflow, steps)
+
+
+  def _run(self, schedule, steps: int):
+    """One batch from its start state; returns qpos, qvel, overflow bits, peaks."""
+    import jax  # pylint: disable=g-import-not-at-top
+    import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+
+    n = self.batch_size
+    d = self._init(schedule[0], self.naconmax_per_world * n, self.njmax)
+    carry = jax.device_put((d, jnp.zeros(n, jnp.int32), jnp.zeros(3, jnp.int32)),
+                           self.device)
+    for k0 in range(0, steps, self.chunk_steps):
       k0 = jax.device_put(np.int32(k0), self.device)
       carry = self._advance(self.mjx_model, carry, k0, schedule)
       self.compiled = True
     # Fetch only what is needed: the whole Data holds large constraint buffers.
-    qpos, qvel, bits = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1]))
-    qpos = np.asarray(qpos, np.float64)[:b].reshape(b, v, 3)
-    qvel = np.asarray(qvel, np.float64)[:b].reshape(b, v, 3)
-    bits = np.asarray(bits)[:b]
-    overflow = bits != 0
-    if overflow.any() and self.raise_on_overflow:
-      raise RuntimeError(
-          f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits))}) in "
-          f"worlds {np.nonzero(overflow)[0][:10]}; raise naconmax_per_world "
-          f"({self.naconmax_per_world}) or njmax ({self.njmax})")
-    speeds = np.linalg.norm(qvel, axis=-1).max(axis=1)
-    steps = plan.total_steps.copy()
-    return _checks(c, plan, qpos + self.rest, speeds, np.zeros(b, bool), overflow, steps)
+    qpos, qvel, bits, peak = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1],
+                                             carry[2]))
+    peak = np.asarray(peak, np.int64)
+    self.peak_usage = {
+        "ncollision": int(peak[0]), "nacon": int(peak[1]), "nefc": int(peak[2]),
+        "naconmax": self.naconmax_per_world * n, "njmax": self.njmax}
+    return (np.asarray(qpos, np.float64), np.asarray(qvel, np.float64),
+            np.asarray(bits), peak)
+
+  def _grow(self, bits: np.ndarray, peak: np.ndarray) -> None:
+    """Grows the buffers named by the overflow ``bits`` by ``grow_factor``.
+
+    Contact overflows (broadphase, narrowphase, CCD, which follows ``naconmax``) grow
+    the contacts per world, row overflows (``nefc``, ``njmax_nnz``) grow ``njmax``;
+    each to at least ``grow_factor`` x its recorded peak demand. The flex collision
+    path clamps its counters at the capacity, so the peak can understate the demand
+    and the growth is geometric.
+    """
+    n, f = self.batch_size, self.grow_factor
+    seen = int(np.bitwise_or.reduce(bits))
+    old = (self.naconmax_per_world, self.njmax)
+    if seen & (_CONTACT_BITS | ~(_CONTACT_BITS | _ROW_BITS)):
+      need = int(np.ceil(f * max(peak[0], peak[1]) / n))
+      self.naconmax_per_world = max(int(np.ceil(f * old[0])), need)
+    if seen & _ROW_BITS:
+      self.njmax = max(int(np.ceil(f * old[1])), int(np.ceil(f * peak[2])))
+    warnings.warn(
+        f"MJX buffers overflowed (bits {seen}, peak demand {self.peak_usage}); rerunning "
+        f"the batch with naconmax_per_world {old[0]} -> {self.naconmax_per_world}, njmax "
+        f"{old[1]} -> {self.njmax}", RuntimeWarning, stacklevel=3)
 
 
 def make_simulator(config: SimConfig, backend: str = "cpu", batch_size: int | None = None,

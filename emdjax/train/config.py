@@ -25,6 +25,7 @@ class TrainConfig:
   # lax.scan with the batch sampling inside) and validation examples per chunk.
   steps_per_call: int = 100
   eval_batch_size: int = 64
+  scan_unroll: int = 1  # lax.scan unroll of the steps of one call
 
   def __post_init__(self):
     v.one_of(self, "losses", ("s+c", "s", "s+r"))
@@ -32,6 +33,6 @@ class TrainConfig:
     v.positive(self, "learning_rate")
     v.in_range(self, "lr_decay", 1e-6, 1.0)
     for f in ("num_steps", "eval_every", "patience", "log_every", "checkpoint_every",
-              "steps_per_call", "eval_batch_size"):
+              "steps_per_call", "eval_batch_size", "scan_unroll"):
       v.integer_at_least(self, f, 1)
     v.integer_at_least(self, "seed", 0)

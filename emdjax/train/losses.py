@@ -155,30 +155,36 @@ def loss_grads(params, batch: Any, config: ModelConfig, names: Sequence[str]
 
   p_enc, p_man, p_dec = params["encoder"], params["manipulator"], params["decoder"]
   zeros = jax.tree.map(jnp.zeros_like, params)
-  c_before, vjp_enc_before = jax.vjp(lambda p: enc(p, s_before), p_enc)
+  b = s_before.shape[0]
+  if len(names) > 1:
+    # One encoder pass over [s_before; s_after] (half the kernel launches of two
+    # passes); each loss pulls back through it with zeros where it does not reach.
+    c_both, vjp_both = jax.vjp(lambda p: enc(p, jnp.concatenate([s_before, s_after])),
+                               p_enc)
+    c_before, c_after = c_both[:b], c_both[b:]
+    vjp_enc = lambda ct_before, ct_after: vjp_both(jnp.concatenate([ct_before, ct_after]))
+  else:
+    c_before, vjp_one = jax.vjp(lambda p: enc(p, s_before), p_enc)
+    vjp_enc = lambda ct_before, ct_after: vjp_one(ct_before)
   c_hat, vjp_man = jax.vjp(man, p_man, c_before)
   s_hat, vjp_dec = jax.vjp(dec, p_dec, c_hat)
 
   losses = {"loss_s": mse(s_hat, s_after)}
   g_dec, ct_c_hat = vjp_dec(2.0 * (s_hat - s_after) / s_hat.size)
   g_man, ct_c_before = vjp_man(ct_c_hat)
-  (g_enc,) = vjp_enc_before(ct_c_before)
+  (g_enc,) = vjp_enc(ct_c_before, jnp.zeros_like(c_before))
   grads = [{"encoder": g_enc, "manipulator": g_man, "decoder": g_dec}]
   for name in names[1:]:
     if name == "c":
-      c_after = enc(p_enc, s_after)
       losses["loss_c"] = mse(c_hat, c_after)
       g_man_c, _ = vjp_man(2.0 * (c_hat - c_after) / c_hat.size)
       grads.append({**zeros, "manipulator": g_man_c})
     else:  # "r"
-      c_after, vjp_enc_after = jax.vjp(lambda p: enc(p, s_after), p_enc)
-      rec_before, vjp_dec_before = jax.vjp(dec, p_dec, c_before)
-      rec_after, vjp_dec_after = jax.vjp(dec, p_dec, c_after)
-      losses["loss_r"] = 0.5 * (mse(rec_before, s_before) + mse(rec_after, s_after))
-      g_dec_b, ct_b = vjp_dec_before((rec_before - s_before) / rec_before.size)
-      g_dec_a, ct_a = vjp_dec_after((rec_after - s_after) / rec_after.size)
-      (g_enc_b,) = vjp_enc_before(ct_b)
-      (g_enc_a,) = vjp_enc_after(ct_a)
-      grads.append({**zeros, "encoder": jax.tree.map(jnp.add, g_enc_b, g_enc_a),
-                    "decoder": jax.tree.map(jnp.add, g_dec_b, g_dec_a)})
+      rec, vjp_rec = jax.vjp(dec, p_dec, c_both)
+      target = jnp.concatenate([s_before, s_after])
+      # 0.5 (mse(before) + mse(after)) = mse over the concatenation (equal sizes).
+      losses["loss_r"] = mse(rec, target)
+      g_dec_r, ct_r = vjp_rec(2.0 * (rec - target) / rec.size)
+      (g_enc_r,) = vjp_both(ct_r)
+      grads.append({**zeros, "encoder": g_enc_r, "decoder": g_dec_r})
   return losses, tuple(grads)

@@ -46,7 +46,8 @@ if TYPE_CHECKING:
 
 # TrainConfig fields that do not change the numbers of a run: a run may resume with
 # other values (e.g. a larger num_steps to train on).
-RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_call")
+RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_call",
+                    "scan_unroll")
 
 
 class TrainState(NamedTuple):
@@ -131,7 +132,8 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
     def body(state, _):
       return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
 
-    return jax.lax.scan(body, state, None, length=num_steps)
+    return jax.lax.scan(body, state, None, length=num_steps,
+                        unroll=min(train_config.scan_unroll, num_steps))
 
   return jax.jit(run, donate_argnums=0)
 
@@ -226,7 +228,7 @@ class _Log:
 
 
 def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, workdir: str,
-          *, progress: bool = True) -> dict[str, Any]:
+          *, progress: bool = True, time_limit_s: float | None = None) -> dict[str, Any]:
   """Trains ``experiment`` in ``workdir``, resuming from its last checkpoint if any.
 
   Args:
@@ -241,10 +243,15 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
       ``action`` [N, A], ``s_after`` [N, X, Y, Z].
     workdir: run directory (checkpoints, metrics.jsonl, curves.png).
     progress: show a tqdm progress bar.
+    time_limit_s: stop cleanly once this much wall time has passed (checked after
+      each jitted call): validate, save the last (and, if improved, the best)
+      checkpoint, return. A later call with the same workdir resumes from there.
+      The extra validation counts towards the plateau rule like a scheduled one.
 
   Returns:
     Summary: ``step``, ``learning_rate``, ``best_val_loss_s``, ``best_step``,
-    ``steps_per_s`` (over the steps of this call, compilation included).
+    ``steps_per_s`` (over the steps of this call, compilation included),
+    ``stopped_early`` (the time limit ended it before ``num_steps``).
 
   Raises:
     ValueError: ``workdir`` holds a checkpoint of another configuration, or a
@@ -310,11 +317,13 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
             (f"step {good[-1]} in {workdir}/checkpoints/last" if good else "none"))
       step += n
       bar.update(n)
+      out_of_time = (time_limit_s is not None and step < tc.num_steps and
+                     time.perf_counter() - start_time >= time_limit_s)
       for k, x in step_losses.items():
         sums[k] = sums.get(k, 0.0) + float(np.sum(x, dtype=np.float64))
       count += n
 
-      if step % tc.log_every == 0 or step == tc.num_steps:
+      if step % tc.log_every == 0 or step == tc.num_steps or out_of_time:
         now = time.perf_counter()
         record = {"step": step, **{k: v / count for k, v in sums.items()},
                   "learning_rate": learning_rate(state),
@@ -323,7 +332,7 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
         bar.set_postfix({k: f"{record[k]:.4g}" for k in sums} | {"lr": f"{record['learning_rate']:.3g}"})
         sums, count, last_log_time = {}, 0, now
 
-      if step % tc.eval_every == 0:
+      if step % tc.eval_every == 0 or out_of_time:
         val_loss = float(evaluate(state.params, val))
         if not math.isfinite(val_loss):
           raise TrainingDiverged(f"validation loss_s is {val_loss} at step {step}; stopped "
@@ -345,8 +354,10 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
           checkpoint.save(workdir, "best", step, {"params": state.params}, metadata(step))
         log.plot(os.path.join(workdir, "curves.png"))
 
-      if step % tc.checkpoint_every == 0 or step == tc.num_steps:
+      if step % tc.checkpoint_every == 0 or step == tc.num_steps or out_of_time:
         save_last(step)
+      if out_of_time:
+        break
   finally:
     bar.close()
     if log.records:
@@ -354,11 +365,13 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
   elapsed = time.perf_counter() - start_time
   return {"step": step, "learning_rate": learning_rate(state),
           "best_val_loss_s": meta["best_val_loss_s"], "best_step": meta["best_step"],
-          "steps_per_s": (step - start_step) / max(elapsed, 1e-9), "losses": names}
+          "steps_per_s": (step - start_step) / max(elapsed, 1e-9), "losses": names,
+          "stopped_early": step < tc.num_steps}
 
 
 def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
-                     augment_config: Any = None, *, progress: bool = True) -> dict[str, Any]:
+                     augment_config: Any = None, *, progress: bool = True,
+                     time_limit_s: float | None = None) -> dict[str, Any]:
   """``train`` on a generated dataset: the paper's sampler, its whole validation split.
 
   Args:
@@ -369,6 +382,7 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
     workdir: run directory.
     augment_config: ``emdjax.data.config.AugmentConfig`` (default: the paper's).
     progress: show a progress bar.
+    time_limit_s: as in ``train``.
 
   Returns:
     ``train``'s summary, plus ``num_val`` (validation examples).
@@ -394,5 +408,6 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
   def sample_fn(split, key):
     return augment.sample_batch(key, split, voxel_config, augment_config)
 
-  summary = train(experiment, sample_fn, train_split, val, workdir, progress=progress)
+  summary = train(experiment, sample_fn, train_split, val, workdir, progress=progress,
+                  time_limit_s=time_limit_s)
   return {**summary, "num_val": num_val}
