@@ -145,3 +145,36 @@ def test_bad_inputs():
   with pytest.raises(ValueError, match="step must be callable"):
     execute.open_loop(MODEL, PARAMS, _cloth(), goal, 1, jax.random.key(0), CFG,
                       None, _observe)
+
+
+def test_closed_loop_batch_with_any_planner():
+  goals = np.stack([_goal((0.3, -0.2), (0.1, 0.2)), _goal((-0.4, 0.1), (0.2, 0.3))])
+  starts = np.stack([_cloth(), _cloth()])
+  calls = []
+
+  def plan_fn(s, g, m, keys):
+    calls.append(m)
+    return planner.plan_batch(MODEL, PARAMS, s, g, m, keys, CFG)
+
+  def batch_step(vertices, actions):
+    return np.stack([_step(v, a) for v, a in zip(vertices, actions)])
+
+  observe = lambda v: np.stack([_observe(x) for x in np.asarray(v)])  # noqa: E731
+  warm = set()
+  ex = execute.closed_loop_batch(plan_fn, starts, goals, 2, jax.random.key(0), batch_step,
+                                 observe, warm=warm)
+  assert ex.vertices.shape == starts.shape and ex.actions.shape == (2, 2, 6)
+  assert ex.predicted.shape == (2, 2) + VOX and ex.iterations.shape == (2, 2)
+  # Each length was compiled by one untimed call first, then timed once.
+  assert calls == [2, 2, 1, 1] and warm == {(2, 2), (1, 2)}
+  assert ex.plan_seconds.shape == (2,) and np.all(ex.plan_seconds > 0)
+  for b in range(2):
+    assert float(execute.binary_error(_observe(ex.vertices[b]), goals[b])) < 0.002
+  # The first round's keys are split(fold_in(key, 0), B), as evaluate_planning's.
+  keys = jax.random.split(jax.random.fold_in(jax.random.key(0), 0), 2)
+  first = planner.plan_batch(MODEL, PARAMS, observe(starts), goals, 2, keys, CFG)
+  np.testing.assert_allclose(ex.actions[:, 0], first.plan[:, 0], atol=1e-6)
+  calls.clear()
+  execute.closed_loop_batch(plan_fn, starts, goals, 2, jax.random.key(0), batch_step,
+                            observe, warm=warm)
+  assert calls == [2, 1]  # already warm: no untimed calls

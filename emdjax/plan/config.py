@@ -49,3 +49,51 @@ class PlanConfig:
     if not self.step_min <= self.step_init <= self.step_max:
       raise ValueError(f"PlanConfig.step_init ({self.step_init}) must lie in "
                        f"[step_min, step_max] = [{self.step_min}, {self.step_max}]")
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+  """Sampling planners through E M^n [D]: random shooting and the cross-entropy method.
+
+  Both evaluate ``population`` plans per round for ``iterations`` rounds, so a plan
+  costs ``population * iterations`` forward evaluations (no backward pass). The
+  default 2000 matches the gradient planner's worst case in FLOPs: iRprop- runs 10
+  instances x up to 100 iterations of forward + backward, and a backward pass of the
+  input gradient costs about one forward (``planner.plan_flops``), i.e. 2000
+  forward-equivalents. Round 0 draws from the same distribution as iRprop-'s initial
+  plans (``grasp_range``, ``max_displacement``, ``one_hand_prob``); random shooting
+  keeps drawing from it, CEM refits a diagonal Gaussian to the ``num_elites`` best
+  plans of each round.
+  """
+
+  method: str = "cem"  # "cem" or "random"
+  mode: str = "latent"  # the default state-matching term, as PlanConfig.mode
+  population: int = 200
+  iterations: int = 10
+  num_elites: int = 20  # CEM: plans the Gaussian is refitted to
+  smoothing: float = 0.0  # CEM: new = smoothing * old + (1 - smoothing) * elite fit
+  min_std: float = 0.01  # CEM: floor of the per-coordinate standard deviation
+  grasp_range: float = 0.7
+  max_displacement: float = 1.4
+  one_hand_prob: float = 0.5
+  # Plans evaluated per vectorized chunk (0: a whole round at once); bounds memory in
+  # voxel mode, where every plan is decoded.
+  eval_chunk: int = 0
+
+  def __post_init__(self):
+    v.one_of(self, "method", ("cem", "random"))
+    v.one_of(self, "mode", ("latent", "voxel"))
+    for f in ("population", "iterations", "num_elites"):
+      v.integer_at_least(self, f, 1)
+    v.integer_at_least(self, "eval_chunk", 0)
+    v.in_range(self, "smoothing", 0.0, 1.0)
+    v.in_range(self, "one_hand_prob", 0.0, 1.0)
+    v.positive(self, "min_std", "grasp_range", "max_displacement")
+    if self.num_elites > self.population:
+      raise ValueError(f"SamplingConfig.num_elites ({self.num_elites}) exceeds "
+                       f"SamplingConfig.population ({self.population})")
+
+  @property
+  def evaluations(self) -> int:
+    """Plan evaluations (forward passes of E M^n [D]) per plan search."""
+    return self.population * self.iterations

@@ -12,7 +12,12 @@ MuJoCo or ``emdjax.sim``:
 
 Execution is host-side Python (it calls the simulator); each plan inside is the
 jitted ``planner.plan``, compiled once per remaining length, so a closed-loop run of
-length n compiles at most n programs the first time and none afterwards.
+length n compiles at most n programs the first time and none afterwards. Planning
+costs (``emdjax.plan.costs``) pass through ``costs=``, fixed or per round.
+
+``closed_loop_batch`` runs B tasks side by side with any batched planner (iRprop-,
+``sampling``'s CEM or random shooting) and times each round's plan after compiling;
+``emdjax.plan.recovery`` adds failure detection and replanning.
 
 The binary error to the goal is ``mean |round(a) - round(b)|`` over voxels (for
 binary voxels the same as the MSE, paper Table 4). For the self-occlusion runs pass
@@ -23,18 +28,23 @@ re-observing ``Execution.vertices`` without occlusion and calling ``binary_error
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+import time
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from emdjax import rng
+from emdjax.plan import costs as costs_lib
 from emdjax.plan import planner
 from emdjax.plan.config import PlanConfig
 
 Step = Callable[[np.ndarray, np.ndarray], np.ndarray]
 Observe = Callable[[np.ndarray], jax.typing.ArrayLike]
+# Planning costs: None (the paper's loss), a fixed tuple of Cost, or a callable
+# t -> tuple of Cost giving round t's terms (e.g. a region box moved into frame t).
+Costs = Any
 
 
 class Execution(NamedTuple):
@@ -126,9 +136,14 @@ def _finish(vertices, actions, predicted, planned, achieved, goal, plan_losses):
       plan_losses=np.asarray(plan_losses, np.float32))
 
 
+def costs_at(costs: Costs, t: int) -> Sequence[costs_lib.Cost] | None:
+  """Round ``t``'s cost terms: ``costs(t)`` when callable, else ``costs`` itself."""
+  return costs(t) if callable(costs) else costs
+
+
 def closed_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typing.ArrayLike,
                 n: int, key: jax.Array, config: PlanConfig, step: Step,
-                observe: Observe) -> Execution:
+                observe: Observe, *, costs: Costs = None) -> Execution:
   """Algorithm 2: plan n steps, execute the first, observe, replan n - 1, ...
 
   The plan before step ``t`` (``t = 0..n-1``) uses key ``fold_in(key, t)``
@@ -142,6 +157,9 @@ def closed_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typi
     key: PRNG key.
     step: simulator, ``(vertices [V, 3], action [6]) -> vertices [V, 3]``.
     observe: observation, ``vertices [V, 3] -> voxels [X, Y, Z]``.
+    costs: planning costs (``planner.plan``'s ``costs``), or a callable ``t -> costs``
+      called before round ``t`` (after step ``t - 1`` was executed), e.g. to express a
+      region in the frame of the current state.
 
   Returns:
     ``Execution`` with n executed steps.
@@ -152,7 +170,7 @@ def closed_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typi
   actions, predicted, planned, plan_losses = [], [], [], []
   for t in range(n):
     result = planner.plan(model, params, achieved[-1], goal, n - t, rng.step_key(key, t),
-                          config)
+                          config, costs=costs_at(costs, t))
     action = np.asarray(result.plan[0])
     predicted.append(np.asarray(planner.predict(model, params, achieved[-1], action[None]))[0])
     planned.append(np.asarray(result.predicted))
@@ -188,3 +206,90 @@ def open_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typing
     achieved.append(_observe(observe, vertices[-1], goal.shape))
   return _finish(vertices, list(plan), predicted, [np.asarray(result.predicted)], achieved,
                  goal, [float(result.loss)])
+
+
+# ------------------------------------------------------------- batched, any planner
+
+# plan_batch_fn(starts [B, X, Y, Z], goals [B, X, Y, Z], n, keys [B]) -> PlanResult (batched)
+PlanBatchFn = Callable[[jax.Array, jax.Array, int, jax.Array], planner.PlanResult]
+BatchStep = Callable[[np.ndarray, np.ndarray], np.ndarray]
+ObserveBatch = Callable[[np.ndarray], jax.typing.ArrayLike]
+
+
+class BatchExecution(NamedTuple):
+  """B tasks executed closed loop side by side (NumPy arrays on the host).
+
+  Attributes:
+    vertices: [B, V, 3] final states (frame of the last state).
+    actions: [B, n, 6] executed actions.
+    predicted: [B, n, X, Y, Z] each round's plan-final prediction
+      ``PlanResult.predicted``.
+    plan_seconds: [n] wall time of each round's batched plan, device-synchronised
+      (``block_until_ready``) and, with ``warm``, after compiling.
+    iterations: [n, B] ``PlanResult.iterations`` of each round's plans.
+    plan_losses: [n, B] each round's planning loss.
+  """
+
+  vertices: np.ndarray
+  actions: np.ndarray
+  predicted: np.ndarray
+  plan_seconds: np.ndarray
+  iterations: np.ndarray
+  plan_losses: np.ndarray
+
+
+def closed_loop_batch(plan_batch_fn: PlanBatchFn, start_vertices: np.ndarray,
+                      goal_voxels: jax.typing.ArrayLike, n: int, key: jax.Array,
+                      batch_step: BatchStep, observe_batch: ObserveBatch, *,
+                      warm: set | None = None) -> BatchExecution:
+  """Algorithm 2 for B tasks with any batched planner (iRprop-, CEM, random shooting).
+
+  Round ``t = 0..n-1``: plan ``n - t`` steps for every task with keys
+  ``split(fold_in(key, t), B)``, execute every task's first action in one
+  ``batch_step`` call, observe.
+
+  Args:
+    plan_batch_fn: ``(starts, goals, m, keys) -> PlanResult`` with a batch axis.
+    start_vertices: [B, V, 3].
+    goal_voxels: [B, X, Y, Z] the goals as the planner sees them.
+    n: manipulations (>= 1).
+    key: PRNG key.
+    batch_step: ``(vertices [B, V, 3], actions [B, 6]) -> [B, V, 3]`` (next frames).
+    observe_batch: ``vertices [B, V, 3] -> voxels [B, X, Y, Z]``.
+    warm: optional set of ``(m, B)`` already compiled; a round whose ``(m, B)`` is not
+      in it first runs the planner once untimed (compiling it) and adds it, so
+      ``plan_seconds`` never includes compilation. The caller keeps one set per
+      planner function.
+
+  Returns:
+    ``BatchExecution``.
+  """
+  if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+    raise ValueError(f"n must be an integer >= 1, got {n!r}")
+  states = np.asarray(start_vertices, np.float32)
+  if states.ndim != 3 or states.shape[-1] != 3:
+    raise ValueError(f"start_vertices must have shape [B, V, 3], got {states.shape}")
+  goals = jnp.asarray(goal_voxels, jnp.float32)
+  b = states.shape[0]
+  if goals.ndim != 4 or goals.shape[0] != b:
+    raise ValueError(f"goal_voxels must have shape [B={b}, X, Y, Z], got {goals.shape}")
+  actions, predicted, seconds, iterations, losses = [], [], [], [], []
+  for t in range(n):
+    m = int(n - t)
+    keys = jax.random.split(rng.step_key(key, t), b)
+    starts = jnp.asarray(observe_batch(states), jnp.float32)
+    if warm is not None and (m, b) not in warm:
+      jax.block_until_ready(plan_batch_fn(starts, goals, m, keys))
+      warm.add((m, b))
+    t0 = time.perf_counter()
+    result = jax.block_until_ready(plan_batch_fn(starts, goals, m, keys))
+    seconds.append(time.perf_counter() - t0)
+    first = np.asarray(result.plan[:, 0], np.float32)
+    actions.append(first)
+    predicted.append(np.asarray(result.predicted))
+    iterations.append(np.asarray(result.iterations))
+    losses.append(np.asarray(result.loss, np.float32))
+    states = np.asarray(batch_step(states, first), np.float32)
+  return BatchExecution(vertices=states, actions=np.stack(actions, 1),
+                        predicted=np.stack(predicted, 1), plan_seconds=np.asarray(seconds),
+                        iterations=np.stack(iterations), plan_losses=np.stack(losses))

@@ -35,19 +35,24 @@ Design decisions (see also notes/plan_notes.md):
 - Static (recompile when changed): ``n``, the model, ``mode``, ``num_instances``,
   ``max_iterations``, ``patience``, ``check_every``. Everything else in
   ``PlanConfig`` is traced, so sweeping e.g. ``eta_plus`` does not recompile.
+- The loss is a weighted sum of cost terms (``emdjax.plan.costs``; keyword
+  ``costs``): the functions are static, weights and data traced. Without
+  ``costs`` it is the paper's state matching for ``mode`` (weight 1, the same numbers
+  as before the terms existed: ``1.0 * x`` is exact).
 """
 
 from __future__ import annotations
 
 import functools
 import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from emdjax.optim import irprop
+from emdjax.plan import costs as costs_lib
 from emdjax.plan.config import PlanConfig
 
 ACTION_SIZE = 6
@@ -108,10 +113,18 @@ class _Static(NamedTuple):
   max_iterations: int
   patience: int
   check_every: int
+  terms: tuple = ()  # the cost functions (static); their weights and data are traced
 
 
-def _static(config: PlanConfig) -> _Static:
-  return _Static(config.mode, config.max_iterations, config.patience, config.check_every)
+def _static(config: PlanConfig, terms: tuple = ()) -> _Static:
+  return _Static(config.mode, config.max_iterations, config.patience, config.check_every,
+                 terms)
+
+
+def _cost_parts(costs, mode: str) -> tuple[tuple, tuple]:
+  """(static functions, traced (weight, data)) of ``costs`` (default: the paper's loss)."""
+  costs = costs_lib.default_costs(mode) if costs is None else costs_lib.check_costs(costs)
+  return costs_lib.split(costs)
 
 
 def _hyper(config: PlanConfig) -> dict[str, float]:
@@ -143,7 +156,29 @@ def _rollout(model, params, latent, actions, length=None):
   return latent
 
 
-def _search(model, params, latent0, target, init_plans, lengths, hyper, static):
+class _Task(NamedTuple):
+  start: jax.Array
+  goal: jax.Array
+  start_latent: jax.Array
+  goal_latent: jax.Array
+
+
+def _task(model, params, start, goal) -> _Task:
+  # E(goal) is only read by the latent-matching term; XLA drops it when unused.
+  return _Task(start, goal, model.encode(params, start), model.encode(params, goal))
+
+
+def _objective(model, params, task: _Task, cost_args, terms, actions, length=None):
+  """The planning loss ``sum_k w_k term_k`` of one plan (``length``: steps used)."""
+  latent = _rollout(model, params, task.start_latent, actions, length)
+  steps = None if length is None else (jnp.arange(actions.shape[0]) < length)
+  ctx = costs_lib.Context(actions, latent, task.start, task.goal,
+                          start_latent=task.start_latent, goal_latent=task.goal_latent,
+                          decode=functools.partial(model.decode, params), steps=steps)
+  return costs_lib.total(terms, cost_args, ctx)
+
+
+def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
   """The vmapped iRprop- search of Algorithm 1 from ``init_plans [I, n, 6]``.
 
   ``lengths`` is None (every instance uses all n steps) or [I] int32 (instance i's
@@ -157,10 +192,7 @@ def _search(model, params, latent0, target, init_plans, lengths, hyper, static):
       step_max=hyper["step_max"])
 
   def objective(actions, length):
-    latent = _rollout(model, params, latent0, actions, length)
-    if static.mode == "latent":
-      return jnp.mean(jnp.square(latent - target))
-    return jnp.mean(jnp.square(model.decode(params, latent) - target))
+    return _objective(model, params, task, cost_args, static.terms, actions, length)
 
   value_and_grad = jax.vmap(jax.value_and_grad(objective),
                             in_axes=(0, None if lengths is None else 0))
@@ -214,21 +246,15 @@ def _search(model, params, latent0, target, init_plans, lengths, hyper, static):
   return out.best_plans, out.best_loss, out.losses, out.it
 
 
-def _targets(model, params, start, goal, mode):
-  latent0 = model.encode(params, start)
-  target = model.encode(params, goal) if mode == "latent" else goal
-  return latent0, target
-
-
-def _plan_impl(model, params, start, goal, key, init_plans, hyper, n, num, static):
-  latent0, target = _targets(model, params, start, goal, static.mode)
+def _plan_impl(model, params, start, goal, key, init_plans, hyper, cost_args, n, num, static):
+  task = _task(model, params, start, goal)
   if init_plans is None:
     init_plans = _draw_plans(key, n, num, hyper)
   best_plans, best_loss, losses, it = _search(
-      model, params, latent0, target, init_plans, None, hyper, static)
+      model, params, task, cost_args, init_plans, None, hyper, static)
   best = jnp.argmin(best_loss)
   plan = best_plans[best]
-  predicted = model.decode(params, _rollout(model, params, latent0, plan))
+  predicted = model.decode(params, _rollout(model, params, task.start_latent, plan))
   return PlanResult(plan=plan, loss=best_loss[best], predicted=predicted, losses=losses,
                     instance_plans=best_plans, instance_losses=best_loss, iterations=it)
 
@@ -237,20 +263,20 @@ _plan_jit = jax.jit(_plan_impl, static_argnames=("model", "n", "num", "static"))
 
 
 @functools.partial(jax.jit, static_argnames=("model", "n", "num", "static"))
-def _plan_batch_jit(model, params, starts, goals, keys, hyper, n, num, static):
+def _plan_batch_jit(model, params, starts, goals, keys, hyper, cost_args, n, num, static):
   def one(start, goal, key):
-    return _plan_impl(model, params, start, goal, key, None, hyper, n, num, static)
+    return _plan_impl(model, params, start, goal, key, None, hyper, cost_args, n, num, static)
   return jax.vmap(one)(starts, goals, keys)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "max_n", "num", "static"))
-def _plan_auto_jit(model, params, start, goal, key, hyper, max_n, num, static):
-  latent0, target = _targets(model, params, start, goal, static.mode)
+def _plan_auto_jit(model, params, start, goal, key, hyper, cost_args, max_n, num, static):
+  task = _task(model, params, start, goal)
   keys = jax.random.split(key, max_n)
   init = jax.vmap(lambda k: _draw_plans(k, max_n, num, hyper))(keys)  # [max_n, I, max_n, 6]
   lengths = jnp.repeat(jnp.arange(1, max_n + 1, dtype=jnp.int32), num)
   best_plans, best_loss, losses, it = _search(
-      model, params, latent0, target, init.reshape(max_n * num, max_n, ACTION_SIZE),
+      model, params, task, cost_args, init.reshape(max_n * num, max_n, ACTION_SIZE),
       lengths, hyper, static)
   best_plans = best_plans.reshape(max_n, num, max_n, ACTION_SIZE)
   best_loss = best_loss.reshape(max_n, num)
@@ -262,7 +288,7 @@ def _plan_auto_jit(model, params, start, goal, key, hyper, max_n, num, static):
   k = jnp.argmin(scores)
   length = steps[k]
   plan = length_plans[k]
-  predicted = model.decode(params, _rollout(model, params, latent0, plan, length))
+  predicted = model.decode(params, _rollout(model, params, task.start_latent, plan, length))
   pad = jnp.arange(max_n)[None, :, None] >= steps[:, None, None]
   length_plans = jnp.where(pad, jnp.nan, length_plans)
   return AutoPlanResult(
@@ -444,7 +470,8 @@ def initial_plans(key: jax.Array, n: int, config: PlanConfig = PlanConfig()) -> 
 def plan(model, params, start_voxels: jax.typing.ArrayLike,
          goal_voxels: jax.typing.ArrayLike, n: int, key: jax.Array,
          config: PlanConfig = PlanConfig(), *,
-         init_plans: jax.typing.ArrayLike | None = None) -> PlanResult:
+         init_plans: jax.typing.ArrayLike | None = None,
+         costs: Sequence[costs_lib.Cost] | None = None) -> PlanResult:
   """An n-step plan from ``start_voxels`` to ``goal_voxels`` (Algorithm 1).
 
   One jitted program (compiled once per model, ``n``, instance count and the static
@@ -463,6 +490,11 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
     config: search settings.
     init_plans: optional [I, n, 6] initial plans replacing the random draw (e.g. a
       warm start from a previous plan); I then overrides ``config.num_instances``.
+    costs: optional tuple of ``emdjax.plan.costs.Cost`` terms whose weighted sum is
+      the planning loss (default: the paper's state matching for ``config.mode``,
+      ``costs.default_costs``). The set of term functions is static; weights and
+      data are traced (changing them does not recompile). ``goal_voxels`` is passed
+      to the terms as ``ctx.goal`` (a region goal may pass any voxels of the shape).
 
   Returns:
     ``PlanResult``: best ``plan [n, 6]``, its ``loss``, ``predicted`` voxels, the
@@ -473,11 +505,12 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
     ValueError: naming the bad argument, for voxels of the wrong rank, shape (vs.
       each other and vs. the model's decoder output) or dtype, non-finite concrete
       voxels, ``n < 1``, a bad key, a params pytree that does not fit the model, or
-      bad ``init_plans``.
+      bad ``init_plans`` or ``costs``.
   """
   n = _check_n(n)
   _check_task(model, params, start_voxels, goal_voxels, config)
   key = _check_key(key, None)
+  terms, cost_args = _cost_parts(costs, config.mode)
   num = config.num_instances
   if init_plans is not None:
     spec = _spec(init_plans, "init_plans")
@@ -490,12 +523,14 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
     init_plans = jnp.asarray(init_plans, jnp.float32)
     num = spec.shape[0]
   return _plan_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels), key,
-                   init_plans, _hyper(config), n=n, num=num, static=_static(config))
+                   init_plans, _hyper(config), cost_args, n=n, num=num,
+                   static=_static(config, terms))
 
 
 def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
                goal_voxels: jax.typing.ArrayLike, n: int, keys: jax.Array,
-               config: PlanConfig = PlanConfig()) -> PlanResult:
+               config: PlanConfig = PlanConfig(), *,
+               costs: Sequence[costs_lib.Cost] | None = None) -> PlanResult:
   """``plan`` for B tasks in one jitted call (``jit(vmap(plan))``).
 
   Args:
@@ -503,6 +538,7 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
     start_voxels: [B, X, Y, Z].
     goal_voxels: [B, X, Y, Z].
     keys: [B] PRNG keys (or [B, 2] uint32 raw keys), one per task.
+    costs: as in ``plan``; the same terms, weights and data for every task.
 
   Returns:
     ``PlanResult`` with a leading batch axis B on every field. Every task keeps its
@@ -514,14 +550,16 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
   n = _check_n(n)
   s = _check_task(model, params, start_voxels, goal_voxels, config, batched=True)
   keys = _check_key(keys, s.shape[0])
+  terms, cost_args = _cost_parts(costs, config.mode)
   return _plan_batch_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
-                         keys, _hyper(config), n=n, num=config.num_instances,
-                         static=_static(config))
+                         keys, _hyper(config), cost_args, n=n, num=config.num_instances,
+                         static=_static(config, terms))
 
 
 def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
               goal_voxels: jax.typing.ArrayLike, max_n: int, key: jax.Array,
-              config: PlanConfig = PlanConfig()) -> AutoPlanResult:
+              config: PlanConfig = PlanConfig(), *,
+              costs: Sequence[costs_lib.Cost] | None = None) -> AutoPlanResult:
   """A plan of unknown length: searches lengths 1..max_n at once (paper, Future Work).
 
   Runs ``num_instances`` searches for every length ``k`` side by side in one
@@ -537,6 +575,8 @@ def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
   Args:
     model, params, start_voxels, goal_voxels, key, config: as in ``plan``.
     max_n: the longest plan considered (static, >= 1).
+    costs: as in ``plan``; terms see ``ctx.steps`` (1 for the used steps), and the
+      constraint terms ignore unused steps.
 
   Returns:
     ``AutoPlanResult``; execute ``result.plan[:result.length]``.
@@ -544,9 +584,10 @@ def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
   max_n = _check_n(max_n, "max_n")
   _check_task(model, params, start_voxels, goal_voxels, config)
   key = _check_key(key, None)
+  terms, cost_args = _cost_parts(costs, config.mode)
   return _plan_auto_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
-                        key, _hyper(config), max_n=max_n, num=config.num_instances,
-                        static=_static(config))
+                        key, _hyper(config), cost_args, max_n=max_n,
+                        num=config.num_instances, static=_static(config, terms))
 
 
 def predict(model, params, start_voxels: jax.typing.ArrayLike,

@@ -1,0 +1,96 @@
+"""End-to-end runs of compare_planners.py and region_goal.py on one tiny dataset and run.
+
+Both launchers run as subprocesses exactly as a user types them (the helpers and the
+tiny dataset fixture are test_experiments.py's). One tiny run serves both: an
+initialised C4 net of tiny width saved as a run's best checkpoint in-process (the
+train launcher has its own tests; training it here would only add a minute of
+compiling to two launchers that read a checkpoint).
+"""
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from emdjax import configs
+from emdjax.data import voxel
+from emdjax.model import emd
+from emdjax.train import checkpoint
+
+from test_experiments import TINY_MODEL, _csv_rows, _run, tiny_data  # noqa: F401  pylint: disable=unused-import
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+  run = str(tmp_path_factory.mktemp("runs") / "C4")
+  exp = configs.experiment("C4")
+  features = tuple(int(f) for f in TINY_MODEL[0].split("=")[1].split(","))
+  # The voxel subdivision the trainer picks for the tiny dataset's 5 x 5 grid (0.35 m).
+  exp = dataclasses.replace(
+      exp, model=dataclasses.replace(exp.model, features=features),
+      voxel=dataclasses.replace(exp.voxel, subdivide=voxel.subdivision_for(0.35, exp.voxel)))
+  params = emd.init(jax.random.key(0), exp.model)
+  checkpoint.save(run, "best", 0, {"params": params}, {
+      "experiment": exp.name, "config": dataclasses.asdict(exp), "seed": 0, "step": 0})
+  return run
+
+
+def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):  # noqa: F811
+  out = tmp_path / "results"
+  args = [f"--data={tiny_data}", f"--runs={tiny_run}", "--splits=test", "--per_kind=1",
+          "--kinds=1-0,1-2", "--population=8", "--iterations=3", "--num_elites=2",
+          f"--out={out}"]
+  _run("compare_planners.py", *args)
+  md = (out / "compare_planners.md").read_text()
+  assert "Command: `python" in md and "compare_planners.py" in md and "Device: cpu" in md
+  rows = _csv_rows(out / "compare_planners.csv")
+  assert rows[0][:3] == ["split", "planner", "kind"]
+  got = {(r[1], r[2]) for r in rows[1:]}
+  for name in ("C4 iRprop-", "C4 CEM", "C4 random shooting", "do nothing"):
+    assert {(name, "1-0"), (name, "1-2"), (name, "all")} <= got
+  by = {(r[1], r[2]): r for r in rows[1:]}
+  for name in ("C4 iRprop-", "C4 CEM", "C4 random shooting"):
+    for kind in ("1-0", "1-2", "all"):
+      r = by[(name, kind)]
+      assert 0.0 <= float(r[3]) <= 1.0
+      assert float(r[6]) > 0 and float(r[7]) > 0  # timed after compiling, non-zero
+  # Sampling spends exactly population x rounds forward evaluations per plan.
+  assert by[("C4 CEM", "1-0")][8] == "24 fwd"
+  evals, kind = by[("C4 iRprop-", "1-0")][8].split()
+  assert kind == "fwd+bwd" and 10 <= int(evals) <= 1000 and int(evals) % 10 == 0
+  res = json.load(open(out / "compare_planners.json"))["results"]["test"]
+  assert len(res["C4 CEM"]["1-2"]["round_seconds"]) == 1  # one timed plan per round
+  # The do-nothing row scores the start state: a planner's error is a real number
+  # in [0, 1] beside it, and "all" averages the kinds' tasks.
+  nothing = [float(by[("do nothing", k)][3]) for k in ("1-0", "1-2")]
+  assert float(by[("do nothing", "all")][3]) == pytest.approx(np.mean(nothing), abs=1e-4)
+  with pytest.raises(AssertionError, match="refusing to overwrite"):
+    _run("compare_planners.py", *args)
+
+
+def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_path):  # noqa: F811
+  out = tmp_path / "region"
+  _run("region_goal.py", f"--data={tiny_data}", f"--runs={tiny_run}", "--regions=left",
+       "--steps=1", "--num_instances=2", "--max_iterations=3", f"--out={out}")
+  md = (out / "region_goal.md").read_text()
+  assert "region_goal.py" in md and "Device: cpu" in md
+  rows = _csv_rows(out / "region_goal.csv")
+  assert rows[0][:2] == ["region", "box lo (m)"]
+  assert [r[0] for r in rows[1:]] == ["left", "left (scripted fold)"]
+  res = json.load(open(out / "region_goal.json"))["results"][0]
+  # The flat 1.4 m cloth spans [-0.7, 0.7]^2: the left half plus one voxel (0.0625 m).
+  np.testing.assert_allclose(res["lo"], [-0.7625, -0.7625, 0.0], atol=1e-4)
+  np.testing.assert_allclose(res["hi"], [0.0625, 0.7625, 0.25], atol=1e-4)
+  # Before planning 11 of the 24 occupied voxel columns per row lie right of the box.
+  assert res["before"]["outside"] == pytest.approx(11 / 24, abs=1e-6)
+  assert res["before"]["occupancy_ratio"] == 1.0
+  for k in ("outside", "outside_fraction", "occupancy_ratio"):
+    assert 0.0 <= res["after"][k] <= 2.0
+  assert len(res["actions"]) == 1 and len(res["actions"][0]) == 6
+  # The reference fold grasps the right edge's corners and moves them across (1.4 m).
+  np.testing.assert_allclose(res["scripted"]["action"], [0.7, -0.7, 0.7, 0.7, -1.4, 0.0],
+                             atol=1e-5)
+  with open(out / "region_goal.png", "rb") as f:
+    assert f.read(8) == b"\x89PNG\r\n\x1a\n"
