@@ -22,6 +22,8 @@ start=$(date +%s)
 deadline=$((start + DEADLINE_S))
 mkdir -p "$WORK/results" "$WORK/export"
 export PYTHONUNBUFFERED=1
+# Benchmarks may share the GPU with this pipeline: allocate as needed, not 75 %.
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
 log() { echo "[$(( $(date +%s) - start ))s] $*" | tee -a "$WORK/pipeline.log"; }
 left() { echo $(( deadline - $(date +%s) )); }
 
