@@ -28,6 +28,12 @@ log() { echo "[$(( $(date +%s) - start ))s] $*" | tee -a "$WORK/pipeline.log"; }
 left() { echo $(( deadline - $(date +%s) )); }
 
 log "device: $(nvidia-smi -L 2>/dev/null | head -1)"
+# Run from a private copy of the code: later device calls re-send the working tree,
+# and a changed file must not reach a pipeline stage that is already under way.
+mkdir -p "$WORK/src"
+tar cf - --exclude=./.gpuwheels --exclude=./.git . | tar xf - -C "$WORK/src"
+cd "$WORK/src"
+export PYTHONPATH="$HOME/gpusite:$WORK/src"
 if ls .warpcache/warp_cache.tgz.* >/dev/null 2>&1; then
   mkdir -p ~/.cache && cat .warpcache/warp_cache.tgz.* | tar xzf - -C ~/.cache && \
     log "restored the Warp kernel cache"
