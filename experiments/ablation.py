@@ -4,10 +4,12 @@ r"""The paper's ablation: train configurations, then write Tables 3, 4 (6) and 5
       --configs=C4,C3,C5,C6,C0,C1,C2,C7,C4-occ --seeds=0 --out=experiments/results
 
 Each configuration trains in ``<workdir>/<config>_s<seed>`` (rerunning resumes, or
-skips finished runs), then every table is written as Markdown and CSV with the
-paper's numbers in adjacent columns, headed by this command, the versions, the
-device and the seeds. C5 and C6 are planned with both planners (the paper's C5, C5*,
-C6, C6* rows), the others with the latent planner; C4-occ gives Table 6.
+skips finished runs; with ``--devices=all`` the seeds of a configuration train side
+by side, vmapped per device and split over the devices, each in its own workdir),
+then every table is written as Markdown and CSV with the paper's numbers in
+adjacent columns, headed by this command, the versions, the device and the seeds.
+C5 and C6 are planned with both planners (the paper's C5, C5*, C6, C6* rows), the
+others with the latent planner; C4-occ gives Table 6.
 """
 
 from __future__ import annotations
@@ -17,10 +19,10 @@ import os
 
 from absl import app, flags, logging
 
-from emdjax import configs
+from emdjax import configs, parallel
 from emdjax.data import config as data_config
 from emdjax.eval import reports, tables
-from emdjax.train import trainer
+from emdjax.train import multi, trainer
 
 
 _DATA = flags.DEFINE_string("data", None, "Dataset directory.", required=True)
@@ -39,6 +41,9 @@ _BATCH = flags.DEFINE_integer("batch_size", None, "Simulator worlds per call (mj
 _TIME_PLANS = flags.DEFINE_integer("time_plans", 20, "Plans timed per length (Table 5).")
 _SEED = flags.DEFINE_integer("eval_seed", 0, "Seed of evaluation sampling and planning.")
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing table files.")
+_DEVICES = flags.DEFINE_string(
+    "devices", None, "Train the seeds of each configuration side by side over these "
+    "devices: 'all', a count ('4') or indices ('0,1'). Unset: one run at a time.")
 
 
 def experiment_for(name: str, seed: int) -> configs.Experiment:
@@ -65,15 +70,27 @@ def main(argv):
   logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
   seeds = [int(s) for s in _SEEDS.value]
   workdirs = []
+  devices = None if _DEVICES.value is None else parallel.select_devices(_DEVICES.value)
   for name in _CONFIGS.value:
-    for seed in seeds:
-      exp = experiment_for(name, seed)
-      workdir = os.path.join(_WORKDIR.value, f"{name}_s{seed}")
-      print(f"== {name} seed {seed}: {exp.description} ({workdir})", flush=True)
-      summary = trainer.train_on_dataset(exp, _DATA.value, workdir, data_config.AugmentConfig())
-      print(f"   best validation loss_s {summary['best_val_loss_s']} at step "
-            f"{summary['best_step']}", flush=True)
-      workdirs.append(workdir)
+    dirs = [os.path.join(_WORKDIR.value, f"{name}_s{seed}") for seed in seeds]
+    if devices is None:
+      for seed, workdir in zip(seeds, dirs):
+        exp = experiment_for(name, seed)
+        print(f"== {name} seed {seed}: {exp.description} ({workdir})", flush=True)
+        summary = trainer.train_on_dataset(exp, _DATA.value, workdir,
+                                           data_config.AugmentConfig())
+        print(f"   best validation loss_s {summary['best_val_loss_s']} at step "
+              f"{summary['best_step']}", flush=True)
+    else:
+      exp = experiment_for(name, seeds[0])
+      print(f"== {name} seeds {seeds} on {len(devices)} device(s): {exp.description} "
+            f"({', '.join(dirs)})", flush=True)
+      summaries = multi.train_seeds_on_dataset(exp, seeds, _DATA.value, dirs,
+                                               data_config.AugmentConfig(), devices=devices)
+      for seed, summary in zip(seeds, summaries):
+        print(f"   seed {seed}: best validation loss_s {summary['best_val_loss_s']} at "
+              f"step {summary['best_step']}", flush=True)
+    workdirs += dirs
   prov = tables.provenance(seeds, extra={"dataset": os.path.abspath(_DATA.value),
                                          "simulator": _BACKEND.value,
                                          "eval_seed": _SEED.value})

@@ -6,6 +6,10 @@ CPU (C MuJoCo on all cores):
 GPU (MJX warp, one H100; the full default dataset in one run):
   python experiments/generate_data.py --out=data/cloth --backend=mjx --batch_size=512
 
+All local GPUs (every call's worlds split evenly, 512 per GPU here on 8 GPUs):
+  python experiments/generate_data.py --out=data/cloth --backend=mjx --batch_size=4096 \
+      --devices=all
+
 Killed and restarted with the same flags, it finishes the same dataset.
 """
 
@@ -32,6 +36,10 @@ _NTHREAD = flags.DEFINE_integer("nthread", 0, "cpu backend threads (0: all CPUs)
 _NACON = flags.DEFINE_integer("naconmax_per_world", None, "mjx contact buffer per world")
 _NJMAX = flags.DEFINE_integer("njmax", None, "mjx constraint rows per world")
 _PROGRESS = flags.DEFINE_bool("progress", True, "show a progress bar")
+_DEVICES = flags.DEFINE_string(
+    "devices", None, "split every simulator call over devices: mjx, 'all', a count "
+    "('4') or indices ('0,1'), with batch_size counting the worlds over all of them; "
+    "cpu, a count of C MuJoCo simulators. Unset: one simulator")
 
 
 def _define_config_flags(cls, prefix=""):
@@ -69,7 +77,8 @@ def main(argv):
       options["njmax"] = _NJMAX.value
   summary = generate.generate(_OUT.value, sim_config, gen_config, backend=_BACKEND.value,
                               batch_size=_BATCH.value, progress=_PROGRESS.value,
-                              pool_chunks=_POOL.value, backend_options=options)
+                              pool_chunks=_POOL.value, backend_options=options,
+                              devices=_DEVICES.value)
   print(f"dataset    {summary['path']}")
   print(f"sequences  {summary['sequences']} ({summary['generated']} generated this run)")
   print(f"rejected   {summary['rejected']}")

@@ -63,6 +63,14 @@ def test_same_seed_same_dataset_and_batching_does_not_matter(reference, tmp_path
   assert not np.array_equal(a["actions"], _files(third)["actions"])
 
 
+def test_split_over_simulators_gives_the_same_dataset(reference, tmp_path):
+  # Every call's worlds split over 2 C MuJoCo simulators (the multi-GPU code path).
+  other = str(tmp_path / "split")
+  generate.generate(other, SIM, GEN, batch_size=3, progress=False, devices=2)
+  for name, arr in _files(reference[0]).items():
+    np.testing.assert_array_equal(_files(other)[name], arr, err_msg=name)
+
+
 def test_resume_after_kill_is_identical(reference, tmp_path):
   path, _ = reference
   out = str(tmp_path / "killed")

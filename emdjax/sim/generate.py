@@ -36,6 +36,7 @@ from emdjax.data import dataset
 from emdjax.sim import backends
 from emdjax.sim import cloth
 from emdjax.sim import manipulation as manip
+from emdjax.sim import sharded
 from emdjax.sim.config import GenerateConfig, SimConfig
 
 
@@ -156,7 +157,7 @@ class StopGeneration(RuntimeError):
 def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
              backend: str = "cpu", batch_size: int | None = None, progress: bool = True,
              pool_chunks: int | None = None, backend_options: dict | None = None,
-             stop_after_chunks: int | None = None) -> dict[str, Any]:
+             stop_after_chunks: int | None = None, devices: Any = None) -> dict[str, Any]:
   """Generates (or finishes) the dataset at ``path``.
 
   Args:
@@ -173,6 +174,11 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
     backend_options: passed to the backend.
     stop_after_chunks: test hook, raises ``StopGeneration`` once this many chunks
       are on disk (a simulated kill).
+    devices: split every simulator call over several simulators
+      (``sharded.make_simulator``): for "mjx" a device spec ("all", "0,1", a count),
+      for "cpu" a count; ``batch_size`` then counts the worlds of a call over all of
+      them. It changes no numbers (each world is simulated alone), so a dataset may
+      be resumed with other devices. None: one simulator.
 
   Returns:
     Summary dict: ``sequences``, ``generated`` (this run), ``rejected``, ``wall_s``,
@@ -211,8 +217,8 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
     summary.update(rejected=meta["rejected"], wall_s=0.0, world_steps_per_s=0.0)
     return summary
 
-  simulator = backends.make_simulator(sim_config, backend, batch_size=batch_size,
-                                      **(backend_options or {}))
+  simulator = sharded.make_simulator(sim_config, backend, batch_size=batch_size,
+                                     devices=devices, **(backend_options or {}))
   flat = cloth.flat_vertices(sim_config)
   bar = None
   if progress:
