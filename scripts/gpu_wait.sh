@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Waits up to WAIT_S seconds for scripts/gpu_pipeline.sh to finish (or a log line to
 # match UNTIL), prints its log, and copies what is ready to DEST (e.g. the device
-# tool's $OUT): results/ always; export groups named in GROUPS ("dataset warp").
+# tool's $OUT): results/ as one tarball, and the export groups named in GROUPS
+# ("dataset", "warp").
 #   WORK=/tmp/emdjax_gpu WAIT_S=500 GROUPS="dataset" DEST=$OUT scripts/gpu_wait.sh
 set -u
 WORK=${WORK:-/tmp/emdjax_gpu}
@@ -20,7 +21,6 @@ if [ -n "$DEST" ]; then
   for g in $GROUPS; do
     [ -d "$WORK/export/$g" ] && mkdir -p "$DEST/$g" && cp "$WORK/export/$g"/* "$DEST/$g/"
   done
-  [ -z "$GROUPS" ] && mkdir -p "$DEST/results" && \
-    (cd "$WORK/results" && tar czf "$DEST/results/results.tgz" . )
+  mkdir -p "$DEST/results" && (cd "$WORK/results" && tar czf "$DEST/results/results.tgz" .)
 fi
 ls -la "$WORK/export"/* 2>/dev/null | head -20
