@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 import pytest
+import toys
 
 from emdjax import configs, parallel
 from emdjax.plan import planner
@@ -34,7 +35,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def _run_with_fake_devices(code: str, count: int = 4, timeout: float = 240.0) -> str:
   """Runs ``code`` in a fresh interpreter that sees ``count`` CPU devices."""
   env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={count}",
-         "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}
+         "JAX_PLATFORMS": "cpu",
+         "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")])}
   proc = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=ROOT, env=env,
                         capture_output=True, text=True, timeout=timeout)
   assert proc.returncode == 0, (f"subprocess failed:\n{proc.stdout[-3000:]}\n"
@@ -106,17 +108,6 @@ _L = 8
 _VOX = (4, 4, 2)
 
 
-class _Toy(NamedTuple):
-  encode: object
-  manipulate: object
-  decode: object
-
-
-def _encode(params, voxels):
-  del params
-  return voxels.reshape(-1)[:_L]
-
-
 def _manipulate(params, latent, action):
   # The last latent entry gates the action: a task whose gate is 0 cannot improve
   # and stops early (after patience + 1 iterations), the others run on.
@@ -125,12 +116,7 @@ def _manipulate(params, latent, action):
                                 gate])
 
 
-def _decode(params, latent):
-  del params
-  return jax.numpy.zeros(32, latent.dtype).at[:_L].set(latent).reshape(_VOX)
-
-
-TOY = _Toy(_encode, _manipulate, _decode)
+TOY = toys.latent_in_voxels(_L, _VOX, _manipulate)
 
 
 def _toy_tasks(b):

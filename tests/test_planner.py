@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import toys
 
 from emdjax.model.config import ModelConfig
 from emdjax.plan import planner
@@ -16,27 +17,9 @@ VOX = (32, 32, 16)
 L = 16  # toy latent size
 
 
-class ToyModel(NamedTuple):
-  encode: Callable
-  manipulate: Callable
-  decode: Callable
-
-
-def _encode(params, voxels):
-  # The latent is stored in the first L voxels: goals with a known latent are easy to build.
-  del params
-  return voxels.reshape(-1)[:L]
-
-
-def _manipulate(params, latent, action):
-  # M(c, a) = R c + tanh(A a): injective in a (A has full column rank), and for n = 2 the
-  # map (a1, a2) -> R^2 c + R f(a1) + f(a2) is injective too (16 equations, 12 unknowns).
-  return params["R"] @ latent + jnp.tanh(params["A"] @ action)
-
-
-def _decode(params, latent):
-  del params
-  return jnp.zeros(np.prod(VOX), latent.dtype).at[:L].set(latent).reshape(VOX)
+# M(c, a) = R c + tanh(A a): injective in a (A has full column rank), and for n = 2 the
+# map (a1, a2) -> R^2 c + R f(a1) + f(a2) is injective too (16 equations, 12 unknowns).
+_manipulate = toys.affine_tanh
 
 
 def _frozen(params, latent, action):
@@ -45,8 +28,8 @@ def _frozen(params, latent, action):
   return params["R"] @ latent
 
 
-MODEL = ToyModel(_encode, _manipulate, _decode)
-FROZEN = ToyModel(_encode, _frozen, _decode)
+MODEL = toys.latent_in_voxels(L, VOX)
+FROZEN = toys.latent_in_voxels(L, VOX, _frozen)
 
 
 def _params(seed=0):

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import toys
 
 from emdjax.plan import costs
 from emdjax.plan import planner
@@ -17,27 +18,8 @@ VOX = (8, 8, 4)
 L = 8
 
 
-class ToyModel(NamedTuple):
-  encode: Callable
-  manipulate: Callable
-  decode: Callable
-
-
-def _encode(params, voxels):
-  del params
-  return voxels.reshape(-1)[:L]
-
-
-def _manipulate(params, latent, action):
-  return params["R"] @ latent + jnp.tanh(params["A"] @ action)
-
-
-def _decode(params, latent):
-  del params
-  return jnp.zeros(np.prod(VOX), latent.dtype).at[:L].set(latent).reshape(VOX)
-
-
-MODEL = ToyModel(_encode, _manipulate, _decode)
+_manipulate = toys.affine_tanh
+MODEL = toys.latent_in_voxels(L, VOX)
 _rng = np.random.default_rng(0)
 PARAMS = {"A": jnp.asarray(0.5 * _rng.normal(size=(L, 6)), jnp.float32),
           "R": jnp.asarray(0.9 * np.linalg.qr(_rng.normal(size=(L, L)))[0], jnp.float32)}
