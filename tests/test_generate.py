@@ -151,3 +151,16 @@ def test_launcher_end_to_end(tmp_path):
   assert "world-steps/s" in res.stdout
   assert dataset.load(out, "validation").vertices.shape == (1, 4, 49, 3)
   assert json.load(open(os.path.join(out, "meta.json")))["complete"] is True
+
+
+def test_mjx_buffer_peaks_are_kept_across_batches():
+  class _Sim:
+    peak_usage = {}
+
+  sim = _Sim()
+  generate._record_peaks(sim)  # a backend without a report: nothing kept
+  assert not hasattr(sim, "max_peak_usage")
+  for usage in ({"nacon": 5, "naconmax": 10}, {"nacon": 3, "naconmax": 20}):
+    sim.peak_usage = usage
+    generate._record_peaks(sim)
+  assert sim.max_peak_usage == {"nacon": 5, "naconmax": 20}

@@ -193,7 +193,10 @@ class MjxSimulator:
   with the overflowing buffer grown by ``grow_factor`` (at least to that factor of
   its peak; only XLA retraces, the Warp kernels are shape-generic and are not
   rebuilt), at most ``max_regrow`` times. ``peak_usage`` holds the last batch's
-  peaks and capacities (the generator records the largest in its metadata).
+  peaks and capacities.
+
+  ``device``: the JAX device holding the model and every batch (default: the first);
+  ``emdjax.sim.sharded`` builds one simulator per device.
   """
 
   backend = "mjx"
@@ -202,7 +205,7 @@ class MjxSimulator:
                naconmax_per_world: int | None = None, njmax: int | None = None,
                chunk_steps: int | None = None, raise_on_overflow: bool = True,
                compiler_options: dict | None = None, grow_on_overflow: bool = True,
-               grow_factor: float = 2.0, max_regrow: int = 3):
+               grow_factor: float = 2.0, max_regrow: int = 3, device: Any = None):
     import jax  # pylint: disable=g-import-not-at-top
     from mujoco import mjx  # pylint: disable=g-import-not-at-top
 
@@ -241,7 +244,7 @@ class MjxSimulator:
     opt = mx.opt.replace(_impl=impl.replace(warn_overflow=0))
     # Commit every argument to one device: a mix of committed and uncommitted
     # arguments across calls compiles the program twice (measured).
-    self.device = jax.devices()[0]
+    self.device = jax.devices()[0] if device is None else device
     self.mjx_model = jax.device_put(mx.replace(opt=opt), self.device)
     mj_model = self.model
 

@@ -130,6 +130,7 @@ def simulate_grouped(simulator: backends.Simulator, vertices: np.ndarray,
   for s in range(0, n, batch_size):
     sel = order[s:s + batch_size]
     parts.append((sel, simulator.simulate(vertices[sel], actions[sel])))
+    _record_peaks(simulator)
   fields = {}
   for name in backends.SimResult._fields:
     first = np.asarray(getattr(parts[0][1], name))
@@ -138,6 +139,16 @@ def simulate_grouped(simulator: backends.Simulator, vertices: np.ndarray,
       out[sel] = getattr(res, name)
     fields[name] = out
   return backends.SimResult(**fields)
+
+
+def _record_peaks(simulator) -> None:
+  """Keeps the largest MJX buffer demand and capacity seen (``peak_usage`` of every
+  batch, where the backend reports one) in ``simulator.max_peak_usage``."""
+  usage = getattr(simulator, "peak_usage", None)
+  if not usage:
+    return
+  best = getattr(simulator, "max_peak_usage", None) or {}
+  simulator.max_peak_usage = {k: max(v, best.get(k, v)) for k, v in usage.items()}
 
 
 def _versions() -> dict:
@@ -247,6 +258,9 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
   stats = {"generation": {"wall_s": wall, "world_steps": world_steps,
                           "world_steps_per_s": world_steps / max(wall, 1e-9),
                           "batch_size": batch_size, "resumed": summary["generated"] < n}}
+  if getattr(simulator, "max_peak_usage", None):
+    # The largest per-batch demand of the MJX buffers: what to size them from next time.
+    stats["generation"]["mjx_peak_usage"] = simulator.max_peak_usage
   meta = writer.finalize(stats)
   summary.update(rejected=meta["rejected"], wall_s=wall, world_steps=world_steps,
                  world_steps_per_s=world_steps / max(wall, 1e-9))

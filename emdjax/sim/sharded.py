@@ -171,22 +171,8 @@ def _mjx_parts(config, batch_size, devices, options) -> list[backends.Simulator]
   else:
     chosen = parallel.select_devices(devices)
   part = -(-batch_size // len(chosen))
-  return [_mjx_on(config, part, device, options) for device in chosen]
-
-
-def _mjx_on(config, batch_size, device, options) -> backends.Simulator:
-  """An ``MjxSimulator`` whose program and data live on ``device``.
-
-  ``MjxSimulator`` commits its model and every batch to ``self.device`` (the first
-  device), and its jitted functions run where their arguments are; so moving the
-  model and the attribute moves the simulator.
-  """
-  import jax  # pylint: disable=g-import-not-at-top
-
-  sim = backends.MjxSimulator(config, batch_size=batch_size, **options)
-  sim.device = device
-  sim.mjx_model = jax.device_put(sim.mjx_model, device)
-  return sim
+  return [backends.MjxSimulator(config, batch_size=part, device=device, **options)
+          for device in chosen]
 
 
 __all__ = ["ShardedSimulator", "make_simulator"]
