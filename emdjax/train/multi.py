@@ -185,13 +185,12 @@ def _open_run(experiment, workdir: str, step: int) -> tuple[_Run, trainer.TrainS
   """A run's state at ``step`` (0: fresh) and its bookkeeping; newer files dropped."""
   mc, tc = experiment.model, experiment.train
   os.makedirs(workdir, exist_ok=True)
-  config = trainer._config_dict(experiment)  # pylint: disable=protected-access
+  config = trainer.config_dict(experiment)
   state = trainer.init_state(mc, tc)
   meta = {"best_val_loss_s": None, "best_step": None, "plateau": 0}
   if checkpoint.steps(workdir, "last"):
     stored = checkpoint.load_metadata(workdir, "last")
-    # pylint: disable-next=protected-access
-    trainer._check_resumable(stored.get("config", {}), config, workdir)
+    trainer.check_resumable(stored.get("config", {}), config, workdir)
   if step:
     abstract = jax.eval_shape(lambda: state)
     items, stored = checkpoint.restore(
@@ -205,7 +204,7 @@ def _open_run(experiment, workdir: str, step: int) -> tuple[_Run, trainer.TrainS
   for kind in checkpoint.KINDS:
     checkpoint.delete_after(workdir, kind, step)
   run = _Run(experiment, workdir, config, meta)
-  run.log = trainer._Log(workdir, step if step else None)  # pylint: disable=protected-access
+  run.log = trainer.MetricsLog(workdir, step if step else None)
   run.learning_rate = trainer.learning_rate(state)
   return run, state
 

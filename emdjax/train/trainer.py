@@ -169,11 +169,12 @@ def make_evaluate(model_config: ModelConfig, chunk: int) -> Callable:
                                       jnp.asarray(val.action), jnp.asarray(val.s_after))
 
 
-def _config_dict(experiment: "Experiment") -> dict[str, Any]:
+def config_dict(experiment: "Experiment") -> dict[str, Any]:
+  """The experiment as the JSON-able dict stored with its checkpoints."""
   return json.loads(json.dumps(dataclasses.asdict(experiment)))
 
 
-def _check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: str) -> None:
+def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: str) -> None:
   """Raises ValueError listing configuration differences that change the numbers."""
   diffs = []
   for section in ("model", "train", "voxel"):
@@ -188,8 +189,8 @@ def _check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: s
                      f"workdir or the same configuration. Differences: " + "; ".join(diffs))
 
 
-class _Log:
-  """metrics.jsonl writer and curve plotter."""
+class MetricsLog:
+  """metrics.jsonl writer and curve plotter of one run (reopened on resume)."""
 
   def __init__(self, workdir: str, resume_step: int | None):
     self.path = os.path.join(workdir, "metrics.jsonl")
@@ -261,7 +262,7 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
   import tqdm  # pylint: disable=g-import-not-at-top
   mc, tc = experiment.model, experiment.train
   os.makedirs(workdir, exist_ok=True)
-  config = _config_dict(experiment)
+  config = config_dict(experiment)
   names = losses_lib.loss_names(tc)
 
   state = init_state(mc, tc)
@@ -269,7 +270,7 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
   resume_step = None
   if checkpoint.steps(workdir, "last"):
     stored = checkpoint.load_metadata(workdir, "last")
-    _check_resumable(stored.get("config", {}), config, workdir)
+    check_resumable(stored.get("config", {}), config, workdir)
     abstract = jax.eval_shape(lambda: state)
     items, stored = checkpoint.restore(
         workdir, "last", {"params": abstract.params,
@@ -280,7 +281,7 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
     resume_step = int(state.step)
     meta = {k: stored[k] for k in meta}
     checkpoint.delete_after(workdir, "best", resume_step)
-  log = _Log(workdir, resume_step)
+  log = MetricsLog(workdir, resume_step)
 
   def metadata(step: int) -> dict[str, Any]:
     return {"experiment": experiment.name, "config": config, "seed": tc.seed, "step": step,
