@@ -40,8 +40,10 @@ if ls .warpcache/warp_cache.tgz.* >/dev/null 2>&1; then
 fi
 
 log "generate: batch $BATCH"
+# GEN_POOL: chunks of 50 sequences simulated (and then written) together; the default
+# pools all of them (fewest batches), a smaller pool writes the dataset in parts.
 python3 experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
-   --progress=false > "$WORK/results/generate.log" 2>&1
+   ${GEN_POOL:+--pool_chunks=$GEN_POOL} > "$WORK/results/generate.log" 2>&1
 log "generate rc=$? $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
 mkdir -p "$WORK/export/warp"
 tar czf - -C ~/.cache warp 2>/dev/null | split -b 15M - "$WORK/export/warp/warp_cache.tgz."
