@@ -126,7 +126,8 @@ def sim_task() -> list[dict]:
           "padded_world_steps_per_s": padded / wall,
           "first_call_s": first, "overflow": overflow, "diverged": diverged,
           "naconmax_per_world": getattr(sim, "naconmax_per_world", None),
-          "njmax": getattr(sim, "njmax", None), **_peak_memory(),
+          "njmax": getattr(sim, "njmax", None),
+          "buffer_peaks": getattr(sim, "peak_usage", None), **_peak_memory(),
       }
       rows.append(row)
       print(json.dumps(row), flush=True)
