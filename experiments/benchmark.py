@@ -144,6 +144,8 @@ _PLAN_BATCH = flags.DEFINE_list("plan_batch", ["64", "256"], "plan: tasks per pl
 _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode "
                           "(default: the configuration's)")
 _PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
+_PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patience (default: "
+                                 "the configuration's; = max iterations times a full search)")
 _PAPER_STEPS = 1_250_000
 
 
@@ -315,7 +317,8 @@ def plan_task() -> list[dict]:
   else:
     e = configs.experiment(_CONFIG.value)
     params = emd.init(rng.stream(_SEED.value, "init"), e.model)
-  pc = dataclasses.replace(e.plan, mode=_MODE.value or e.plan.mode)
+  pc = dataclasses.replace(e.plan, mode=_MODE.value or e.plan.mode,
+                           patience=_PATIENCE.value or e.plan.patience)
   model = emd.make_model(e.model)
   gen = np.random.default_rng(_SEED.value)
   shape = tuple(e.model.voxel_shape)
