@@ -9,7 +9,9 @@
 # Usage (from the repo root, with mujoco/mjx/warp importable):
 #   DEADLINE_S=1400 WORK=/tmp/emdjax_gpu scripts/gpu_pipeline.sh
 # Everything goes to $WORK (logs, dataset, run, results/, export/); $WORK/DONE marks
-# the end. A Warp kernel cache carried as .warpcache/warp_cache.tgz.* is restored
+# the end. GEN_FLAGS and TRAIN_FLAGS add flags to the generator and the trainer (a dry
+# run on a tiny cloth: GEN_FLAGS="--grid=5 --num_train=6 ..."; see BUILD_NOTES.md).
+# A Warp kernel cache carried as .warpcache/warp_cache.tgz.* is restored
 # first (it skips ~330 s of kernel builds), and this machine's is saved to
 # $WORK/export/warp/ after generation.
 set -u
@@ -31,7 +33,8 @@ log "device: $(nvidia-smi -L 2>/dev/null | head -1)"
 # Run from a private copy of the code: later device calls re-send the working tree,
 # and a changed file must not reach a pipeline stage that is already under way.
 mkdir -p "$WORK/src"
-tar cf - --exclude=./.gpuwheels --exclude=./.git . | tar xf - -C "$WORK/src"
+tar cf - --exclude=./.gpuwheels --exclude=./.git --exclude=./.venv --exclude=./outputs \
+  --exclude=./.scratch --exclude=./data --exclude=./runs . | tar xf - -C "$WORK/src"
 cd "$WORK/src"
 export PYTHONPATH="$HOME/gpusite:$WORK/src"
 if ls .warpcache/warp_cache.tgz.* >/dev/null 2>&1; then
@@ -43,7 +46,7 @@ log "generate: batch $BATCH"
 # GEN_POOL: chunks of 50 sequences simulated (and then written) together; the default
 # pools all of them (fewest batches), a smaller pool writes the dataset in parts.
 python3 experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
-   ${GEN_POOL:+--pool_chunks=$GEN_POOL} > "$WORK/results/generate.log" 2>&1
+   ${GEN_POOL:+--pool_chunks=$GEN_POOL} ${GEN_FLAGS:-} > "$WORK/results/generate.log" 2>&1
 log "generate rc=$? $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
 mkdir -p "$WORK/export/warp"
 tar czf - -C ~/.cache warp 2>/dev/null | split -b 15M - "$WORK/export/warp/warp_cache.tgz."
@@ -57,7 +60,7 @@ budget=$(( $(left) - EVAL_RESERVE_S ))
 log "train C4 for ${budget}s"
 python3 experiments/train.py --config=C4 --data="$WORK/data" --workdir="$WORK/runs/C4" \
    --eval_every=2500 --checkpoint_every=2500 --log_every=500 --time_limit_s="$budget" \
-   --progress=false > "$WORK/results/train.log" 2>&1
+   --progress=false ${TRAIN_FLAGS:-} > "$WORK/results/train.log" 2>&1
 log "train rc=$? $(tail -n 1 "$WORK/results/train.log")"
 cp "$WORK/runs/C4/metrics.jsonl" "$WORK/runs/C4/curves.png" "$WORK/results/" 2>/dev/null
 
