@@ -403,27 +403,10 @@ def train_seeds_on_dataset(experiment, seeds: Sequence[int], data_dir: str,
   Returns:
     One summary per seed, each with ``num_val`` (validation examples) added.
   """
-  from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
-  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
-  augment_config = augment_config or data_config.AugmentConfig()
-  train_split = dataset.load(data_dir, "train")
-  # As trainer.train_on_dataset: the voxel subdivision follows the dataset's grid.
-  first = np.asarray(train_split.vertices[0, 0], np.float64)
-  spacing = float(np.linalg.norm(first[1] - first[0]))
-  subdivide = voxel.subdivision_for(spacing, experiment.voxel)
-  experiment = dataclasses.replace(
-      experiment, voxel=dataclasses.replace(experiment.voxel, subdivide=subdivide))
-  voxel_config = experiment.voxel
-  val_split = jax.device_put(dataset.load(data_dir, "validation"))
-  num_val = augment.num_examples(val_split)
-  val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
-
-  def sample_fn(split, key):
-    return augment.sample_batch(key, split, voxel_config, augment_config)
-
-  summaries = train_seeds(experiment, seeds, sample_fn, train_split, val, workdirs,
-                          devices=devices, progress=progress)
-  return [{**s, "num_val": num_val} for s in summaries]
+  inputs = trainer.dataset_inputs(experiment, data_dir, augment_config)
+  summaries = train_seeds(inputs.experiment, seeds, inputs.sample_fn, inputs.train_split,
+                          inputs.val, workdirs, devices=devices, progress=progress)
+  return [{**s, "num_val": inputs.num_val} for s in summaries]
 
 
 __all__ = ["make_multi_train_steps", "train_seeds", "train_seeds_on_dataset"]

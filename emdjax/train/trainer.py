@@ -370,6 +370,44 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
           "stopped_early": step < tc.num_steps}
 
 
+class DatasetInputs(NamedTuple):
+  """What training on a generated dataset needs (``dataset_inputs``)."""
+
+  experiment: Any  # the experiment, its voxel subdivision set from the dataset's grid
+  train_split: Any  # the training split (host memory maps)
+  val: Any  # all validation examples (no augmentation), on the device
+  num_val: int
+  sample_fn: Callable  # (split, key) -> batch: the paper's sampler
+
+
+def dataset_inputs(experiment: Experiment, data_dir: str,
+                   augment_config: Any = None) -> DatasetInputs:
+  """The training split, validation examples and sampler of a generated dataset.
+
+  Hole-free voxel surfaces need mesh points denser than the dataset's grid: the voxel
+  subdivision follows the grid spacing of the first (flat) state and is stored with
+  the run's config (``experiment.voxel.subdivide``).
+  """
+  from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
+  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  augment_config = augment_config or data_config.AugmentConfig()
+  train_split = dataset.load(data_dir, "train")
+  first = np.asarray(train_split.vertices[0, 0], np.float64)
+  spacing = float(np.linalg.norm(first[1] - first[0]))
+  subdivide = voxel.subdivision_for(spacing, experiment.voxel)
+  experiment = dataclasses.replace(
+      experiment, voxel=dataclasses.replace(experiment.voxel, subdivide=subdivide))
+  voxel_config = experiment.voxel
+  val_split = jax.device_put(dataset.load(data_dir, "validation"))
+  num_val = augment.num_examples(val_split)
+  val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
+
+  def sample_fn(split, key):
+    return augment.sample_batch(key, split, voxel_config, augment_config)
+
+  return DatasetInputs(experiment, train_split, val, num_val, sample_fn)
+
+
 def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
                      augment_config: Any = None, *, progress: bool = True,
                      time_limit_s: float | None = None) -> dict[str, Any]:
@@ -388,27 +426,7 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
   Returns:
     ``train``'s summary, plus ``num_val`` (validation examples).
   """
-  from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
-  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
-  augment_config = augment_config or data_config.AugmentConfig()
-  train_split = dataset.load(data_dir, "train")
-  # Hole-free voxel surfaces need mesh points denser than the dataset's grid: the
-  # subdivision follows the grid spacing of the first (flat) state, and is stored
-  # with the run's config.
-  first = np.asarray(train_split.vertices[0, 0], np.float64)
-  spacing = float(np.linalg.norm(first[1] - first[0]))
-  subdivide = voxel.subdivision_for(spacing, experiment.voxel)
-  experiment = dataclasses.replace(
-      experiment, voxel=dataclasses.replace(experiment.voxel, subdivide=subdivide))
-  voxel_config = experiment.voxel
-  train_split = jax.device_put(train_split)
-  val_split = jax.device_put(dataset.load(data_dir, "validation"))
-  num_val = augment.num_examples(val_split)
-  val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
-
-  def sample_fn(split, key):
-    return augment.sample_batch(key, split, voxel_config, augment_config)
-
-  summary = train(experiment, sample_fn, train_split, val, workdir, progress=progress,
-                  time_limit_s=time_limit_s)
-  return {**summary, "num_val": num_val}
+  inputs = dataset_inputs(experiment, data_dir, augment_config)
+  summary = train(inputs.experiment, inputs.sample_fn, jax.device_put(inputs.train_split),
+                  inputs.val, workdir, progress=progress, time_limit_s=time_limit_s)
+  return {**summary, "num_val": inputs.num_val}
