@@ -112,6 +112,20 @@ def make_mesh(devices: Sequence[jax.Device], axis_name: str = AXIS) -> jax.shard
   return jax.sharding.Mesh(np.array(devices, dtype=object), (axis_name,))
 
 
+def as_mesh(devices=None) -> jax.sharding.Mesh:
+  """A 1-D mesh over a sequence of devices, or a 1-D mesh returned as is; None: all
+  local devices.
+
+  Raises:
+    ValueError: a mesh of more than one axis, or as ``make_mesh``.
+  """
+  if isinstance(devices, jax.sharding.Mesh):
+    if len(devices.axis_names) != 1:
+      raise ValueError(f"devices must be a 1-D mesh, got axes {devices.axis_names}")
+    return devices
+  return make_mesh(select_devices("all") if devices is None else devices)
+
+
 def batch_sharding(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
   """Leading axis split over the mesh's (single) axis, the rest whole."""
   return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(mesh.axis_names[0]))

@@ -59,7 +59,7 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
     ValueError: as ``planner.plan_batch``; ``starts``, ``goals`` and ``keys`` of
       different batch sizes; ``devices`` empty, repeated or a mesh of several axes.
   """
-  mesh = _mesh(devices)
+  mesh = parallel.as_mesh(devices)
   if mesh.size == 1:
     return planner.plan_batch(model, params, start_voxels, goal_voxels, n, keys, config,
                               **planner_kwargs)
@@ -82,14 +82,6 @@ def _batch(x, name: str) -> int:
   if not shape or shape[0] < 1:
     raise ValueError(f"{name} must have a leading batch axis B >= 1, got shape {tuple(shape)}")
   return int(shape[0])
-
-
-def _mesh(devices) -> jax.sharding.Mesh:
-  if isinstance(devices, jax.sharding.Mesh):
-    if len(devices.axis_names) != 1:
-      raise ValueError(f"devices must be a 1-D mesh, got axes {devices.axis_names}")
-    return devices
-  return parallel.make_mesh(parallel.select_devices("all") if devices is None else devices)
 
 
 __all__ = ["plan_batch"]

@@ -216,14 +216,6 @@ def _metadata(run: _Run, step: int) -> dict[str, Any]:
           "versions": checkpoint.versions()}
 
 
-def _mesh(devices) -> jax.sharding.Mesh:
-  if isinstance(devices, jax.sharding.Mesh):
-    if len(devices.axis_names) != 1:
-      raise ValueError(f"devices must be a 1-D mesh, got axes {devices.axis_names}")
-    return devices
-  return parallel.make_mesh(parallel.select_devices("all") if devices is None else devices)
-
-
 def train_seeds(experiment, seeds: Sequence[int], sample_fn: Callable, data: Any, val: Any,
                 workdirs: Sequence[str], *,
                 devices: Sequence[jax.Device] | jax.sharding.Mesh | None = None,
@@ -253,7 +245,7 @@ def train_seeds(experiment, seeds: Sequence[int], sample_fn: Callable, data: Any
   """
   import tqdm  # pylint: disable=g-import-not-at-top
   seeds, workdirs = _check_args(seeds, workdirs)
-  mesh = _mesh(devices)
+  mesh = parallel.as_mesh(devices)
   mc, tc = experiment.model, experiment.train
   experiments = [dataclasses.replace(experiment, train=dataclasses.replace(tc, seed=s))
                  for s in seeds]
