@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import toys
 
 from emdjax.plan import costs
 from emdjax.plan import planner
@@ -177,20 +178,8 @@ def _decode(params, latent):
 MODEL = ToyModel(_encode, _manipulate, _decode)
 
 
-def _cloth():
-  g = np.linspace(-HALF, HALF, 13)
-  x, y = np.meshgrid(g, g, indexing="ij")
-  return np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.03)], axis=1).astype(np.float32)
-
-
-def _observe(vertices):
-  v = np.asarray(vertices)
-  ix = np.floor((v[:, 0] + 1.0) * 16.0).astype(int) % 32
-  iy = np.floor((v[:, 1] + 1.0) * 16.0).astype(int) % 32
-  iz = np.clip(np.floor(v[:, 2] / 0.25 * 16.0).astype(int), 0, 15)
-  voxels = np.zeros(VOX, np.float32)
-  voxels[ix, iy, iz] = 1.0
-  return voxels
+_cloth = toys.flat_cloth
+_observe = toys.observe
 
 
 def _step(vertices, action):

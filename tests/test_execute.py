@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import toys
 
 from emdjax.plan import execute
 from emdjax.plan import planner
@@ -22,22 +23,8 @@ class ToyModel(NamedTuple):
   decode: Callable
 
 
-def _cloth(cx=0.0, cy=0.0):
-  """A flat square vertex cloud (13 x 13, 5 cm spacing) at height 3 cm."""
-  g = np.linspace(-HALF, HALF, 13)
-  x, y = np.meshgrid(g + cx, g + cy, indexing="ij")
-  return np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.03)], axis=1).astype(np.float32)
-
-
-def _observe(vertices):
-  """Binary occupancy on the 2 x 2 x 0.25 m viewport with periodic x, y."""
-  v = np.asarray(vertices)
-  ix = np.floor((v[:, 0] + 1.0) * 16.0).astype(int) % 32
-  iy = np.floor((v[:, 1] + 1.0) * 16.0).astype(int) % 32
-  iz = np.clip(np.floor(v[:, 2] / 0.25 * 16.0).astype(int), 0, 15)
-  voxels = np.zeros(VOX, np.float32)
-  voxels[ix, iy, iz] = 1.0
-  return voxels
+_cloth = toys.flat_cloth
+_observe = toys.observe
 
 
 def _step(vertices, action):

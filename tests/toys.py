@@ -36,3 +36,24 @@ def latent_in_voxels(latent_size: int, voxel_shape: tuple[int, int, int],
     return flat.reshape(voxel_shape)
 
   return ToyModel(encode, manipulate, decode)
+
+
+CLOTH_HALF = 0.3  # the toy vertex cloth spans [-0.3, 0.3]^2
+
+
+def flat_cloth(cx: float = 0.0, cy: float = 0.0) -> np.ndarray:
+  """A flat square vertex cloud (13 x 13, 5 cm spacing) at height 3 cm."""
+  g = np.linspace(-CLOTH_HALF, CLOTH_HALF, 13)
+  x, y = np.meshgrid(g + cx, g + cy, indexing="ij")
+  return np.stack([x.ravel(), y.ravel(), np.full(x.size, 0.03)], axis=1).astype(np.float32)
+
+
+def observe(vertices) -> np.ndarray:
+  """Binary occupancy [32, 32, 16] of the 2 x 2 x 0.25 m viewport, periodic in x, y."""
+  v = np.asarray(vertices)
+  ix = np.floor((v[:, 0] + 1.0) * 16.0).astype(int) % 32
+  iy = np.floor((v[:, 1] + 1.0) * 16.0).astype(int) % 32
+  iz = np.clip(np.floor(v[:, 2] / 0.25 * 16.0).astype(int), 0, 15)
+  voxels = np.zeros((32, 32, 16), np.float32)
+  voxels[ix, iy, iz] = 1.0
+  return voxels
