@@ -14,6 +14,7 @@ With ``--steps > 0`` there is no settling, so the ``diverged`` column (which inc
 """
 
 import dataclasses
+import itertools
 import json
 import os
 import resource
@@ -146,6 +147,8 @@ _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode
 _PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
 _PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patience (default: "
                                  "the configuration's; = max iterations times a full search)")
+_CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts: "
+                                "ModelConfig.conv_impl values to time")
 _PAPER_STEPS = 1_250_000
 
 
@@ -195,10 +198,11 @@ def train_task() -> list[dict]:
     key = jax.random.key(_SEED.value)
     first_s, times_s = _timed(lambda r: sample(jax.random.fold_in(key, r), split, vc, ac),
                               max(_REPEATS.value, 20))
-    for k in map(int, _STEPS_PER_CALL.value):
-      run = trainer.make_train_steps(e.model, e.train,
+    for k, impl in itertools.product(map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value):
+      mc = dataclasses.replace(e.model, conv_impl=impl)
+      run = trainer.make_train_steps(mc, e.train,
                                      lambda d, kk: augment.sample_batch(kk, d, vc, ac), k)
-      state = [trainer.init_state(e.model, e.train)]
+      state = [trainer.init_state(mc, e.train)]
 
       def call(_):
         state[0], losses = run(state[0], split)
@@ -207,7 +211,8 @@ def train_task() -> list[dict]:
       first, times = _timed(call, _REPEATS.value)
       per_step = float(np.median(times)) / k
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
-             "steps_per_call": k, "first_call_s": first, "steps_per_s": 1.0 / per_step,
+             "steps_per_call": k, "conv_impl": impl, "first_call_s": first,
+             "steps_per_s": 1.0 / per_step,
              "paper_schedule_min": _PAPER_STEPS * per_step / 60,
              "sample_batch_ms": 1e3 * float(np.median(times_s)),
              "device": jax.devices()[0].device_kind, **_peak_memory()}
@@ -267,41 +272,45 @@ def train_parts_task() -> list[dict]:
       lambda kk: augment.sample_batch(jax.random.wrap_key_data(kk.astype(jnp.uint32)), split,
                                       vc, ac),
       (jax.random.key_data(key).astype(jnp.float32),), k, reps))
-  mc = e.model
-  enc = lambda p, s: jax.vmap(emd.encode, (None, 0, None))(p, s, mc)
-  man = lambda p, c, a: jax.vmap(emd.manipulate, (None, 0, 0, None))(p, c, a, mc)
-  dec = lambda p, c: jax.vmap(emd.decode, (None, 0, None))(p, c, mc)
-  c = enc(params, batch.s_before)
   vg = lambda f: jax.grad(lambda *a: jnp.sum(f(*a)), argnums=(0, 1))
-  for dtype in (jnp.float32, jnp.bfloat16):
-    cast = lambda t: jax.tree.map(lambda x: x.astype(dtype), t)
-    p, sb, cc, act = cast(params), cast(batch.s_before), cast(c), cast(batch.action)
-    name = jnp.dtype(dtype).name
-    add("encoder fwd", _per_call_ms(enc, (p, sb), k, reps), dtype=name)
-    add("encoder fwd+bwd", _per_call_ms(vg(enc), (p, sb), k, reps), dtype=name)
-    sb2 = jnp.concatenate([sb, sb])
-    add("encoder fwd+bwd, 2x batch", _per_call_ms(vg(enc), (p, sb2), k, reps), dtype=name)
-    add("manipulator fwd+bwd", _per_call_ms(vg(man), (p, cc, act), k, reps), dtype=name)
-    for mode in ("transpose", "resize"):
-      mcm = dataclasses.replace(mc, upsample=mode)
-      dm = lambda p, c, mcm=mcm: jax.vmap(emd.decode, (None, 0, None))(p, c, mcm)
-      add(f"decoder fwd+bwd ({mode})", _per_call_ms(vg(dm), (p, cc), k, reps), dtype=name)
   names = losses.loss_names(e.train)
-  add("loss_grads (all losses)", _per_call_ms(
-      lambda p, b: losses.loss_grads(p, b, mc, names)[1], (params, batch), k, reps))
-  for unroll in (1, 4):
+  # Whole steps first (they decide the training settings), then the parts.
+  for impl, unroll in itertools.product(_CONV_IMPL.value, (1, 4)):
+    mc = dataclasses.replace(e.model, conv_impl=impl)
     tc = dataclasses.replace(e.train, scan_unroll=unroll)
     run = trainer.make_train_steps(mc, tc, lambda d, kk: augment.sample_batch(kk, d, vc, ac),
                                    200)
     state = [trainer.init_state(mc, tc)]
 
-    def call(_):
+    def call(_, run=run, state=state):
       state[0], out = run(state[0], split)
       return out
 
     first, times = _timed(call, reps)
     add("train step (sampling + grads + update)", 1e3 * float(np.median(times)) / 200,
-        scan_unroll=unroll, first_call_s=first)
+        scan_unroll=unroll, conv_impl=impl, first_call_s=first)
+  for impl in _CONV_IMPL.value:
+    mc = dataclasses.replace(e.model, conv_impl=impl)
+    enc = lambda p, s, mc=mc: jax.vmap(emd.encode, (None, 0, None))(p, s, mc)
+    man = lambda p, c, a, mc=mc: jax.vmap(emd.manipulate, (None, 0, 0, None))(p, c, a, mc)
+    c = enc(params, batch.s_before)
+    for dtype in (jnp.float32, jnp.bfloat16):
+      cast = lambda t, dtype=dtype: jax.tree.map(lambda x: x.astype(dtype), t)
+      p, sb, cc, act = cast(params), cast(batch.s_before), cast(c), cast(batch.action)
+      tag = {"dtype": jnp.dtype(dtype).name, "conv_impl": impl}
+      add("encoder fwd", _per_call_ms(enc, (p, sb), k, reps), **tag)
+      add("encoder fwd+bwd", _per_call_ms(vg(enc), (p, sb), k, reps), **tag)
+      sb2 = jnp.concatenate([sb, sb])
+      add("encoder fwd+bwd, 2x batch", _per_call_ms(vg(enc), (p, sb2), k, reps), **tag)
+      if impl == _CONV_IMPL.value[0]:  # M has no convolution
+        add("manipulator fwd+bwd", _per_call_ms(vg(man), (p, cc, act), k, reps), **tag)
+      for mode in ("transpose", "resize"):
+        mcm = dataclasses.replace(mc, upsample=mode)
+        dm = lambda p, c, mcm=mcm: jax.vmap(emd.decode, (None, 0, None))(p, c, mcm)
+        add(f"decoder fwd+bwd ({mode})", _per_call_ms(vg(dm), (p, cc), k, reps), **tag)
+    add("loss_grads (all losses)", _per_call_ms(
+        lambda p, b, mc=mc: losses.loss_grads(p, b, mc, names)[1], (params, batch), k, reps),
+        conv_impl=impl)
   return rows
 
 

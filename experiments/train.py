@@ -44,6 +44,8 @@ _FEATURES = flags.DEFINE_list("features", None, "encoder feature maps (small tes
 _M_LAYERS = flags.DEFINE_integer("m_layers", None, "layers of M (Table 1 count)")
 _VOXEL_SHAPE = flags.DEFINE_list("voxel_shape", None, "voxel grid X,Y,Z (model and data)")
 _PROGRESS = flags.DEFINE_boolean("progress", True, "show a progress bar")
+_CONV_IMPL = flags.DEFINE_enum("conv_impl", None, ["auto", "xla", "gemm"],
+                               "how E's and D's convolutions run (speed only; default: auto)")
 _UNROLL = flags.DEFINE_integer("scan_unroll", None, "lax.scan unroll of a call's steps")
 _TIME_LIMIT = flags.DEFINE_float("time_limit_s", None, "stop cleanly (validate, checkpoint) "
                                  "after this many seconds; rerun to resume")
@@ -58,6 +60,7 @@ def build_experiment(name: str):
   e = configs.experiment(name)
   shape = tuple(int(s) for s in _VOXEL_SHAPE.value) if _VOXEL_SHAPE.value else None
   model = _replace(e.model, m_layers=_M_LAYERS.value, voxel_shape=shape,
+                   conv_impl=_CONV_IMPL.value,
                    features=tuple(int(f) for f in _FEATURES.value) if _FEATURES.value else None)
   train = _replace(e.train, num_steps=_NUM_STEPS.value, eval_every=_EVAL_EVERY.value,
                    log_every=_LOG_EVERY.value, checkpoint_every=_CKPT_EVERY.value,

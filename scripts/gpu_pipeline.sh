@@ -55,12 +55,16 @@ python3 experiments/pack_dataset.py --src="$WORK/data" --dst="$WORK/export/datas
    > "$WORK/results/pack.log" 2>&1
 log "pack rc=$? $(du -sh "$WORK/export/dataset" 2>/dev/null | cut -f1)"
 
+# A benchmark run beside this pipeline may leave its fastest training-step settings in
+# $WORK/train_choice (e.g. "--conv_impl=gemm --scan_unroll=4"); they change speed only.
+choice=$(cat "$WORK/train_choice" 2>/dev/null)
+[ -n "$choice" ] && log "training settings from the benchmark: $choice"
 budget=$(( $(left) - EVAL_RESERVE_S ))
 [ $budget -lt 60 ] && budget=60
 log "train C4 for ${budget}s"
 python3 experiments/train.py --config=C4 --data="$WORK/data" --workdir="$WORK/runs/C4" \
    --eval_every=2500 --checkpoint_every=2500 --log_every=500 --time_limit_s="$budget" \
-   --progress=false ${TRAIN_FLAGS:-} > "$WORK/results/train.log" 2>&1
+   --progress=false $choice ${TRAIN_FLAGS:-} > "$WORK/results/train.log" 2>&1
 log "train rc=$? $(tail -n 1 "$WORK/results/train.log")"
 cp "$WORK/runs/C4/metrics.jsonl" "$WORK/runs/C4/curves.png" "$WORK/results/" 2>/dev/null
 

@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Waits up to WAIT_S seconds for scripts/gpu_pipeline.sh to finish (or a log line to
 # match UNTIL), prints its log, and copies what is ready to DEST (e.g. the device
-# tool's $OUT): results/ as one tarball, and the export groups named in GROUPS
+# tool's $OUT): results/ as one tarball, and the export groups named in EXPORT
 # ("dataset", "warp").
-#   WORK=/tmp/emdjax_gpu WAIT_S=500 GROUPS="dataset" DEST=$OUT scripts/gpu_wait.sh
+#   WORK=/tmp/emdjax_gpu WAIT_S=500 EXPORT="dataset" DEST=$OUT scripts/gpu_wait.sh
 set -u
+# (Not GROUPS: bash owns that name and ignores a value passed in.)
 WORK=${WORK:-/tmp/emdjax_gpu}
 WAIT_S=${WAIT_S:-500}
 UNTIL=${UNTIL:-}
-GROUPS=${GROUPS:-}
+EXPORT=${EXPORT:-}
 DEST=${DEST:-}
 end=$(( $(date +%s) + WAIT_S ))
 while [ "$(date +%s)" -lt "$end" ] && [ ! -f "$WORK/DONE" ]; do
@@ -18,7 +19,7 @@ done
 cat "$WORK/pipeline.log" 2>/dev/null
 tail -n 3 "$WORK"/results/*.log 2>/dev/null | cut -c1-400
 if [ -n "$DEST" ]; then
-  for g in $GROUPS; do
+  for g in $EXPORT; do
     [ -d "$WORK/export/$g" ] && mkdir -p "$DEST/$g" && cp "$WORK/export/$g"/* "$DEST/$g/"
   done
   mkdir -p "$DEST/results" && (cd "$WORK/results" && tar czf "$DEST/results/results.tgz" .)

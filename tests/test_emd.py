@@ -153,19 +153,30 @@ def test_rollout_and_predict_equal_explicit_loop():
                                 emd.decode(params, want[0], TINY))
 
 
-def test_vmap_equals_loop_and_is_one_batched_convolution():
+@pytest.mark.parametrize("impl,op", [("xla", "conv_general_dilated"), ("gemm", "dot_general")])
+def test_vmap_equals_loop_and_is_one_batched_convolution(impl, op):
+  cfg = dataclasses.replace(TINY, conv_impl=impl)
   params = _params(TINY)
   voxels = (jax.random.uniform(jax.random.key(1), (5,) + TINY.voxel_shape) < 0.2).astype(
       jnp.float32)
-  batched = jax.vmap(emd.encode, in_axes=(None, 0, None))(params, voxels, TINY)
+  batched = jax.vmap(emd.encode, in_axes=(None, 0, None))(params, voxels, cfg)
   for i in range(5):
-    np.testing.assert_allclose(batched[i], emd.encode(params, voxels[i], TINY), atol=1e-6)
+    np.testing.assert_allclose(batched[i], emd.encode(params, voxels[i], cfg), atol=1e-6)
   jaxpr = jax.make_jaxpr(lambda v: jax.vmap(emd.encode, in_axes=(None, 0, None))(
-      params, v, TINY))(voxels)
-  convs = [e for e in jaxpr.eqns if e.primitive.name == "conv_general_dilated"]
-  assert len(convs) == len(TINY.features)
+      params, v, cfg))(voxels)
+  convs = [e for e in jaxpr.eqns if e.primitive.name == op]
+  assert len(convs) == len(TINY.features)  # one per layer, over the whole batch
   assert all(e.outvars[0].aval.shape[0] == 5 for e in convs)
   assert not any(e.primitive.name in ("while", "scan") for e in jaxpr.eqns)
+
+
+def test_conv_impls_give_the_same_model():
+  params = _params(TINY)
+  voxels = (jax.random.uniform(jax.random.key(2), TINY.voxel_shape) < 0.3).astype(jnp.float32)
+  actions = jax.random.uniform(jax.random.key(3), (2, 6), minval=-1, maxval=1)
+  out = {impl: emd.predict(params, voxels, actions, dataclasses.replace(TINY, conv_impl=impl))
+         for impl in ("xla", "gemm")}
+  np.testing.assert_allclose(out["gemm"], out["xla"], atol=1e-5)
 
 
 def test_jit_compiles_once():

@@ -125,3 +125,23 @@ def test_mesh_triangles_cover_grid():
   assert tris.shape == (8, 3) and tris.min() == 0 and tris.max() == 8
   # Every quad's two triangles share its diagonal and together use its four corners.
   assert set(tris[0]) | set(tris[4]) == {0, 1, 3, 4}
+
+
+def test_train_choice_picks_the_fastest_whole_step(tmp_path):
+  log = tmp_path / "parts.log"
+  rows = [{"task": "train_parts", "part": "sample_batch", "ms": 0.1},
+          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 9.0,
+           "conv_impl": "xla", "scan_unroll": 1},
+          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 4.0,
+           "conv_impl": "gemm", "scan_unroll": 4},
+          {"task": "train_parts", "part": "encoder fwd", "ms": 0.01, "conv_impl": "xla"}]
+  log.write_text("W1212 a warning line\n" + "\n".join(map(json.dumps, rows)) + "\n| table |\n")
+  script = os.path.join(ROOT, "scripts", "train_choice.py")
+  run = lambda p: subprocess.run([sys.executable, script, str(p)], capture_output=True,
+                                 text=True, check=True).stdout.strip()
+  assert run(log) == "--conv_impl=gemm --scan_unroll=4"
+  out = tmp_path / "parts.json"
+  out.write_text(json.dumps({"task": "train_parts", "rows": rows[:3]}))
+  assert run(out) == "--conv_impl=gemm --scan_unroll=4"
+  (tmp_path / "none.log").write_text("no rows yet\n")
+  assert run(tmp_path / "none.log") == ""

@@ -147,3 +147,56 @@ def test_init_ranges_and_zero_bias():
 def test_encoder_shapes_are_the_papers():
   assert layers.encoder_shapes((32, 32, 16), 6) == [
       (32, 32, 16), (16, 16, 16), (8, 8, 8), (4, 4, 4), (2, 2, 2), (1, 1, 1), (1, 1, 1)]
+
+
+def _same_params_other_impl(module, impl, x):
+  """(params, y) of ``module`` and y of the same module with ``impl``, in float64."""
+  params = jax.tree.map(lambda t: t.astype(jnp.float64), module.init(jax.random.key(0), x))
+  x = jnp.asarray(x, jnp.float64)
+  return module.apply(params, x), module.clone(impl=impl).apply(params, x)
+
+
+@pytest.mark.parametrize("shape,strides", [((8, 8, 4), (2, 2, 1)), ((4, 6, 4), (2, 2, 2)),
+                                           ((5, 3, 3), (1, 1, 1)), ((5, 7, 3), (2, 2, 2))])
+def test_gemm_conv_equals_xla_conv(shape, strides):
+  x = np.random.default_rng(6).normal(size=(2,) + shape + (3,)).astype(np.float32)
+  with jax.enable_x64(True):
+    want, got = _same_params_other_impl(layers.PeriodicConv(4, strides, impl="xla"), "gemm", x)
+    assert got.shape == want.shape == (2,) + layers.conv_output_shape(shape, strides) + (4,)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["transpose", "resize"])
+@pytest.mark.parametrize("in_shape,out_shape", [((1, 1, 1), (2, 2, 2)), ((4, 4, 4), (8, 8, 4)),
+                                                ((3, 2, 5), (6, 4, 10)), ((3, 3, 3), (5, 6, 3)),
+                                                ((2, 2, 2), (2, 2, 2))])
+def test_gemm_upconv_equals_xla_upconv(mode, in_shape, out_shape):
+  x = np.random.default_rng(7).normal(size=(2,) + in_shape + (2,)).astype(np.float32)
+  with jax.enable_x64(True):
+    up = layers.PeriodicUpConv(3, out_shape, mode, impl="xla")
+    want, got = _same_params_other_impl(up, "gemm", x)
+    assert got.shape == want.shape == (2,) + out_shape + (3,)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+
+
+def test_gemm_conv_gradients_equal_xla():
+  x = np.random.default_rng(8).normal(size=(1, 4, 4, 2, 2)).astype(np.float32)
+  grads = {}
+  for impl in ("xla", "gemm"):
+    conv = layers.PeriodicConv(3, (2, 2, 2), impl=impl)
+    up = layers.PeriodicUpConv(2, (4, 4, 2), "transpose", impl=impl)
+    p = {"c": conv.init(jax.random.key(1), x),
+         "u": up.init(jax.random.key(2), np.zeros((1, 2, 2, 1, 3), np.float32))}
+    loss = lambda p, x, conv=conv, up=up: jnp.sum(jnp.sin(up.apply(p["u"], conv.apply(p["c"], x))))
+    grads[impl] = jax.grad(loss, argnums=(0, 1))(p, x)
+  for a, b in zip(jax.tree.leaves(grads["xla"]), jax.tree.leaves(grads["gemm"])):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_conv_impl_auto_and_bad_names():
+  assert layers.resolve_impl("xla") == "xla" and layers.resolve_impl("gemm") == "gemm"
+  assert layers.resolve_impl("auto") == layers.AUTO_IMPL.get(jax.default_backend(), "xla")
+  with pytest.raises(ValueError, match="convolution impl"):
+    layers.resolve_impl("cudnn")
+  with pytest.raises(ValueError, match="convolution impl"):
+    layers.PeriodicConv(2, impl="fast").init(jax.random.key(0), np.zeros((1, 2, 2, 2, 1)))

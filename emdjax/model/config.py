@@ -32,6 +32,11 @@ class ModelConfig:
   action_size: int = 6
   upsample: str = "transpose"  # decoder up-convolution: "transpose" or "resize"
   decoder_output: str = "tanh"  # decoder's last activation: "tanh" or "clip" ([0, 1])
+  # How E's and D's convolutions run: "xla" (lax.conv_general_dilated, cuDNN on a GPU),
+  # "gemm" (im2col matrix products, layers.conv_gemm / up_conv_gemm) or "auto" (the
+  # measured faster one for the platform, layers.AUTO_IMPL). Same parameters and the
+  # same function up to float rounding; only speed differs (experiments/benchmark.py).
+  conv_impl: str = "auto"
 
   def __post_init__(self):
     if not isinstance(self.features, tuple) or not self.features or not all(
@@ -48,6 +53,7 @@ class ModelConfig:
     v.positive(self, "conv_init", "m_init", "action_init")
     v.one_of(self, "upsample", ("transpose", "resize"))
     v.one_of(self, "decoder_output", ("tanh", "clip"))
+    v.one_of(self, "conv_impl", ("auto", "xla", "gemm"))
 
   @property
   def latent_size(self) -> int:

@@ -45,7 +45,7 @@ class Encoder(nn.Module):
     cfg = self.config
     for layer, features in enumerate(cfg.features):
       x = jnp.tanh(layers.PeriodicConv(features, layers.encoder_strides(layer), cfg.conv_init,
-                                       name=f"conv_{layer}")(x))
+                                       cfg.conv_impl, name=f"conv_{layer}")(x))
     return x.reshape(x.shape[0], -1)
 
 
@@ -63,7 +63,7 @@ class Decoder(nn.Module):
     out_features = tuple(reversed(cfg.features[:-1])) + (1,)
     for layer, features in enumerate(out_features):
       x = layers.PeriodicUpConv(features, shapes[n - 1 - layer], cfg.upsample, cfg.conv_init,
-                                name=f"upconv_{layer}")(x)
+                                cfg.conv_impl, name=f"upconv_{layer}")(x)
       if layer < n - 1 or cfg.decoder_output == "tanh":
         x = jnp.tanh(x)
       else:

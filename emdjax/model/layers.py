@@ -82,10 +82,13 @@ class PeriodicConv(nn.Module):
   features: int
   strides: tuple[int, int, int] = (1, 1, 1)
   init_scale: float = 0.05
+  impl: str = "xla"  # "xla": lax.conv_general_dilated; "gemm": conv_gemm; "auto"
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     kernel, bias = _kernel_and_bias(self, x.shape[-1])
+    if resolve_impl(self.impl) == "gemm":
+      return conv_gemm(x, kernel, self.strides) + bias
     y = jax.lax.conv_general_dilated(periodic_pad(x), kernel, self.strides, "VALID",
                                      dimension_numbers=_DIMS)
     return y + bias
@@ -109,16 +112,23 @@ class PeriodicUpConv(nn.Module):
   out_shape: tuple[int, int, int]
   mode: str = "transpose"
   init_scale: float = 0.05
+  impl: str = "xla"  # "xla": lax.conv_general_dilated; "gemm": up_conv_gemm; "auto"
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     kernel, bias = _kernel_and_bias(self, x.shape[-1])
     factors = tuple(-(-o // i) for o, i in zip(self.out_shape, x.shape[1:4]))
+    impl = resolve_impl(self.impl)
     if self.mode == "resize" or factors == (1, 1, 1):
       for axis, f in enumerate(factors):
         x = jnp.repeat(x, f, axis=axis + 1)
-      y = jax.lax.conv_general_dilated(periodic_pad(x), kernel, (1, 1, 1), "VALID",
-                                       dimension_numbers=_DIMS)
+      if impl == "gemm":
+        y = conv_gemm(x, kernel, (1, 1, 1))
+      else:
+        y = jax.lax.conv_general_dilated(periodic_pad(x), kernel, (1, 1, 1), "VALID",
+                                         dimension_numbers=_DIMS)
+    elif self.mode == "transpose" and impl == "gemm":
+      y = up_conv_gemm(x, kernel, factors)
     elif self.mode == "transpose":
       # Factor f turns n voxels into f (n - 1) + 1 dilated entries; f n outputs of a
       # VALID 3-kernel need f n + 2. z: zero pad (1, f), as a 'SAME' transposed
@@ -134,6 +144,120 @@ class PeriodicUpConv(nn.Module):
       raise ValueError(f"PeriodicUpConv.mode must be 'transpose' or 'resize', got {self.mode!r}")
     y = y[:, :self.out_shape[0], :self.out_shape[1], :self.out_shape[2]]
     return y + bias
+
+
+IMPLS = ("auto", "xla", "gemm")
+# What "auto" picks per JAX platform, by measurement (experiments/benchmark.py
+# --task=train_parts; BUILD_NOTES.md "Convolutions as GEMMs"); unlisted platforms: "xla".
+AUTO_IMPL = {"cpu": "gemm"}
+
+
+def resolve_impl(impl: str) -> str:
+  """``impl`` with ``"auto"`` replaced by the choice for the default JAX platform."""
+  if impl not in IMPLS:
+    raise ValueError(f"convolution impl must be one of {IMPLS}, got {impl!r}")
+  return AUTO_IMPL.get(jax.default_backend(), "xla") if impl == "auto" else impl
+
+
+def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int]) -> jax.Array:
+  """``PeriodicConv``'s convolution as one matrix product (im2col).
+
+  The periodically padded map is unfolded one axis at a time: the 3 taps along an
+  axis are strided slices concatenated along channels, so after x, y and z every
+  output voxel holds its 27 x C_in inputs (9 slices and 3 concatenations, not 27
+  slices: fewer ops to compile). One GEMM with the kernel reshaped to
+  ``[27 C_in, F]`` then replaces the 3D convolution.
+
+  Args:
+    x: [N, X, Y, Z, C_in].
+    kernel: [3, 3, 3, C_in, F] (``DHWIO``, taps in cross-correlation order).
+    strides: per spatial axis.
+
+  Returns:
+    [N, ceil(X/sx), ceil(Y/sy), ceil(Z/sz), F], equal to the ``"xla"`` convolution up
+    to float rounding.
+  """
+  out = conv_output_shape(x.shape[1:4], strides)
+  cols = periodic_pad(x)
+  for axis, (s, o) in enumerate(zip(strides, out)):
+    window = [slice(None)] * cols.ndim
+    taps = []
+    for t in range(KERNEL):
+      window[axis + 1] = slice(t, t + s * (o - 1) + 1, s)
+      taps.append(cols[tuple(window)])
+    cols = jnp.concatenate(taps, axis=-1)  # channels [tap of this axis, earlier ones]
+  # Channels are ordered [kz, ky, kx, C_in].
+  w = kernel.transpose(2, 1, 0, 3, 4).reshape(-1, kernel.shape[-1])
+  return jnp.einsum("nxyzk,kf->nxyzf", cols, w)
+
+
+def _phase_taps(factor: int) -> list[list[tuple[int, int]]]:
+  """Per output phase ``p`` of a transposed convolution with one axis' ``factor``:
+  the (kernel tap ``k``, input shift ``d``) pairs with ``y[f i + p] += w[k] x[i + d]``.
+
+  Follows from ``PeriodicUpConv``'s dilated form: the dilated map holds ``x[j]`` at
+  ``1 + f j``, and output ``o`` reads it at ``o + k``; for ``f = 1`` the shift is
+  ``k - 1`` (an ordinary 'SAME' convolution).
+  """
+  return [[(k, (p + k - 1) // factor) for k in range(KERNEL) if (p + k - 1) % factor == 0]
+          for p in range(factor)]
+
+
+def _axis_table(factor: int) -> tuple[list[int], np.ndarray]:
+  """The input shifts of one axis and the 0/1 table ``[shift, phase, tap]`` of which
+  kernel tap carries which shift to which output phase (``_phase_taps``)."""
+  taps = _phase_taps(factor)
+  shifts = sorted({d for pairs in taps for _, d in pairs})
+  table = np.zeros((len(shifts), factor, KERNEL), np.float32)
+  for p, pairs in enumerate(taps):
+    for k, d in pairs:
+      table[shifts.index(d), p, k] = 1
+  return shifts, table
+
+
+def _shifted(x: jax.Array, axis: int, d: int) -> jax.Array:
+  """``x`` moved by ``-d`` along spatial ``axis`` (so voxel ``i`` holds ``x[i + d]``):
+  wrapped in x and y, zero beyond z's ends."""
+  if d == 0:
+    return x
+  if axis < 2:
+    return jnp.roll(x, -d, axis=axis + 1)
+  n = x.shape[axis + 1]
+  pad = [(0, 0)] * x.ndim
+  pad[axis + 1] = (max(-d, 0), max(d, 0))
+  return jax.lax.slice_in_dim(jnp.pad(x, pad), max(d, 0), max(d, 0) + n, axis=axis + 1)
+
+
+def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int]) -> jax.Array:
+  """``PeriodicUpConv``'s transposed convolution as one GEMM.
+
+  Output voxel ``f i + p`` of a transposed convolution reads the input only at a few
+  shifts ``i + d`` (factor 2: shifts 0 and +1; factor 1: -1, 0, +1). The input is
+  unfolded over those shifts one axis at a time (as in ``conv_gemm``), and one GEMM
+  maps the ``shifts x C_in`` columns to all ``prod(f)`` output phases at once; its
+  weight places each kernel tap at its (shift, phase) pair (``_axis_table``) and zeros
+  elsewhere (factor (2, 2, 2): 27 of 64 blocks non-zero, 2.4x the transposed
+  convolution's FLOPs, in one large GEMM instead of a strided scatter). The phases
+  are interleaved into ``[N, fx X, fy Y, fz Z, F]`` (uncropped).
+
+  Args:
+    x: [N, X, Y, Z, C_in].
+    kernel: [3, 3, 3, C_in, F].
+    factors: up-sampling factor per spatial axis.
+  """
+  n, sx, sy, sz, _ = x.shape
+  feats = kernel.shape[-1]
+  tables = [_axis_table(f) for f in factors]
+  cols = x
+  for axis, (shifts, _) in enumerate(tables):
+    cols = jnp.concatenate([_shifted(cols, axis, d) for d in shifts], axis=-1)
+  # Columns are ordered [shift z, shift y, shift x, C_in]; outputs [px, py, pz, F].
+  (_, tx), (_, ty), (_, tz) = tables
+  w = jnp.einsum("api,bqj,crk,ijkCF->cbaCpqrF", tx, ty, tz, kernel)
+  w = w.reshape(-1, int(np.prod(factors)) * feats)
+  y = jnp.einsum("nxyzk,kf->nxyzf", cols, w).reshape(n, sx, sy, sz, *factors, feats)
+  y = y.transpose(0, 1, 4, 2, 5, 3, 6, 7)
+  return y.reshape(n, factors[0] * sx, factors[1] * sy, factors[2] * sz, feats)
 
 
 def encoder_shapes(voxel_shape: Sequence[int], num_layers: int) -> list[tuple[int, ...]]:

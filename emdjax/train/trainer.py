@@ -48,6 +48,9 @@ if TYPE_CHECKING:
 # other values (e.g. a larger num_steps to train on).
 RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_call",
                     "scan_unroll")
+# Model fields that change speed, not the function (a resume with another value is
+# not bit-identical, as one on another platform is not).
+RESUMABLE_MODEL_FIELDS = ("conv_impl",)
 
 
 class TrainState(NamedTuple):
@@ -180,7 +183,8 @@ def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: st
   for section in ("model", "train", "voxel"):
     a, b = stored.get(section, {}), current[section]
     for key in sorted(set(a) | set(b)):
-      if section == "train" and key in RESUMABLE_FIELDS:
+      if (section == "train" and key in RESUMABLE_FIELDS or
+          section == "model" and key in RESUMABLE_MODEL_FIELDS):
         continue
       if a.get(key) != b.get(key):
         diffs.append(f"{section}.{key}: checkpoint {a.get(key)!r}, now {b.get(key)!r}")

@@ -1,0 +1,29 @@
+"""Prints the train.py flags of the fastest whole training step a train_parts run timed.
+
+Usage: python3 scripts/train_choice.py LOG  ->  "--conv_impl=gemm --scan_unroll=1"
+LOG: the benchmark's stdout (one JSON object a line; other lines are skipped) or its
+--out JSON. Prints nothing when LOG has no whole-step rows. Used by gpu_pipeline.sh.
+"""
+import json
+import sys
+
+
+def rows(path):
+  text = open(path).read()
+  try:
+    return json.loads(text)["rows"]
+  except (ValueError, KeyError, TypeError):
+    out = []
+    for line in text.splitlines():
+      try:
+        out.append(json.loads(line))
+      except ValueError:
+        pass
+    return [r for r in out if isinstance(r, dict)]
+
+
+steps = [r for r in rows(sys.argv[1])
+         if str(r.get("part", "")).startswith("train step") and "conv_impl" in r]
+if steps:
+  best = min(steps, key=lambda r: r["ms"])
+  print(f"--conv_impl={best['conv_impl']} --scan_unroll={best['scan_unroll']}")
