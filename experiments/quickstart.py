@@ -34,7 +34,7 @@ _SEED = flags.DEFINE_integer("seed", 0, "The run's one seed.")
 _GRID = flags.DEFINE_integer("grid", 15, "Cloth vertices per side.")
 _SEQUENCES = flags.DEFINE_list("sequences", ["16", "4", "4"],
                                "Train, test and validation sequences.")
-_STEPS = flags.DEFINE_integer("steps", 240, "Training batches.")
+_STEPS = flags.DEFINE_integer("steps", 600, "Training batches.")
 _FEATURES = flags.DEFINE_list("features", ["8", "8", "16", "16", "32", "64"],
                               "Encoder feature maps of the small model.")
 _LR = flags.DEFINE_float("learning_rate", 1e-3, "Manhattan step (the paper's 5e-5 is for "
