@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from emdjax.data import dataset
+from emdjax.sim import backends
 from emdjax.sim import cloth
 from emdjax.sim import generate
 from emdjax.sim.config import GenerateConfig, SimConfig
@@ -164,3 +165,54 @@ def test_mjx_buffer_peaks_are_kept_across_batches():
     sim.peak_usage = usage
     generate._record_peaks(sim)
   assert sim.max_peak_usage == {"nacon": 5, "naconmax": 20}
+
+
+def test_divergence_reasons_name_each_cause():
+  cfg = SimConfig(grid=7)
+  v = np.zeros((5, 49, 3))
+  v[1, 3, 0] = np.nan
+  v[2, 0, 2] = 50.0  # beyond max_abs_coord
+  speeds = np.array([0.1, 0.1, 0.1, 2.0, 0.1])
+  why = backends.divergence_reasons(cfg, v, speeds, failed=np.array([0, 0, 0, 0, 1], bool))
+  assert set(why) == set(backends.DIVERGENCE_REASONS)
+  got = {k: np.nonzero(f)[0].tolist() for k, f in why.items()}
+  assert got == {"non_finite": [1], "outside": [2], "not_at_rest": [3], "sim_error": [4],
+                 "overflow": []}
+
+
+def test_rejections_are_counted_by_reason_and_step(tmp_path, monkeypatch):
+  """A world made to look still moving after manipulation 2 is redrawn; meta.json says
+  why and where."""
+  real = generate.sharded.make_simulator
+  calls = []
+
+  class StillMoving:
+    def __init__(self, sim):
+      self.sim, self.config, self.backend = sim, sim.config, sim.backend
+
+    def simulate(self, vertices, actions):
+      res = self.sim.simulate(vertices, actions)
+      calls.append(len(actions))
+      if len(calls) == 2:  # the first pool's second manipulation
+        speed, div = res.max_speed.copy(), res.diverged.copy()
+        speed[0], div[0] = 10 * self.config.rest_speed, True
+        res = res._replace(max_speed=speed, diverged=div)
+      return res
+
+  monkeypatch.setattr(generate.sharded, "make_simulator",
+                      lambda *a, **k: StillMoving(real(*a, **k)))
+  gen = dataclasses.replace(GEN, num_train=2, num_test=0, num_val=0)
+  summary = generate.generate(str(tmp_path / "r"), SIM, gen, progress=False)
+  assert summary["rejected"] == 1
+  assert summary["rejected_at_step"] == [0, 1, 0]
+  assert summary["rejected_reasons"]["not_at_rest"] == 1
+  assert sum(summary["rejected_reasons"].values()) == 1
+  meta = dataset.load_meta(str(tmp_path / "r"))
+  assert meta["generation"]["rejected_at_step"] == [0, 1, 0] and meta["rejected"] == 1
+
+
+def test_clean_run_reports_no_rejection_reasons(reference):
+  meta = dataset.load_meta(reference[0])
+  assert meta["generation"]["rejected_at_step"] == [0] * GEN.length
+  assert set(meta["generation"]["rejected_reasons"]) == set(backends.DIVERGENCE_REASONS)
+  assert not any(meta["generation"]["rejected_reasons"].values())

@@ -88,16 +88,36 @@ def _plan(config: SimConfig, vertices, actions) -> _Plan:
   return _Plan(x, a, pinned, grasped, move, total)
 
 
+DIVERGENCE_REASONS = ("non_finite", "outside", "not_at_rest", "sim_error", "overflow")
+
+
+def divergence_reasons(config: SimConfig, vertices: np.ndarray, speeds: np.ndarray,
+                       failed: np.ndarray | None = None,
+                       overflow: np.ndarray | None = None) -> dict[str, np.ndarray]:
+  """Per world ``[B]`` bool, why a settled state counts as diverged.
+
+  Keys ``DIVERGENCE_REASONS``: non-finite positions or speed; a vertex outside
+  ``max_abs_coord``; fastest vertex above ``rest_speed`` after settling (finite states
+  only); a MuJoCo error (``failed``); an MJX buffer overflow. A world may have several.
+  """
+  b = len(vertices)
+  finite = np.all(np.isfinite(vertices), axis=(1, 2)) & np.isfinite(speeds)
+  inside = np.all(np.abs(np.nan_to_num(vertices, nan=np.inf)) <= config.max_abs_coord,
+                  axis=(1, 2))
+  none = np.zeros(b, bool)
+  return {"non_finite": ~finite, "outside": finite & ~inside,
+          "not_at_rest": finite & (np.nan_to_num(speeds, nan=np.inf) > config.rest_speed),
+          "sim_error": none if failed is None else np.asarray(failed, bool),
+          "overflow": none if overflow is None else np.asarray(overflow, bool)}
+
+
 def _checks(config: SimConfig, plan: _Plan, vertices: np.ndarray, speeds: np.ndarray,
             failed: np.ndarray, overflow: np.ndarray, world_steps: np.ndarray) -> SimResult:
   """Puts back ungrasped inputs and flags divergence."""
   vertices = np.where(plan.grasped[:, None, None], vertices, plan.vertices)
   speeds = np.where(plan.grasped, speeds, 0.0)
-  finite = np.all(np.isfinite(vertices), axis=(1, 2)) & np.isfinite(speeds)
-  inside = np.all(np.abs(np.nan_to_num(vertices, nan=np.inf)) <= config.max_abs_coord,
-                  axis=(1, 2))
-  at_rest = np.nan_to_num(speeds, nan=np.inf) <= config.rest_speed
-  diverged = ~(finite & inside & at_rest) | failed | overflow
+  reasons = divergence_reasons(config, vertices, speeds, failed, overflow)
+  diverged = np.any(np.stack(list(reasons.values())), axis=0)
   return SimResult(vertices, plan.grasped, diverged, speeds, world_steps, overflow)
 
 

@@ -193,7 +193,10 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
 
   Returns:
     Summary dict: ``sequences``, ``generated`` (this run), ``rejected``, ``wall_s``,
-    ``world_steps``, ``world_steps_per_s``, ``path``.
+    ``world_steps``, ``world_steps_per_s``, ``path``, and this run's
+    ``rejected_reasons`` (counts per ``backends.DIVERGENCE_REASONS``; a rejection may
+    have several) and ``rejected_at_step`` (rejections per manipulation index), also
+    in ``meta.json["generation"]``.
 
   Raises:
     ValueError: ``path`` holds a different dataset (left untouched), or bad args.
@@ -237,11 +240,17 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
     start_seq = writer.chunk_slice(writer.chunks_done).start if writer.chunks_done < writer.num_chunks else n
     bar = tqdm.tqdm(total=n, initial=start_seq, unit="seq", desc="generate", smoothing=0.1)
   world_steps = 0
+  rejections = {"reasons": dict.fromkeys(backends.DIVERGENCE_REASONS, 0),
+                "at_step": [0] * g.length}
   try:
     for first in range(writer.chunks_done, writer.num_chunks, pool_chunks):
       chunks = list(range(first, min(first + pool_chunks, writer.num_chunks)))
-      out, steps = _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size)
+      out, steps, why = _generate_pool(writer, chunks, simulator, flat, sim_config, g,
+                                       batch_size)
       world_steps += steps
+      for name, count in why["reasons"].items():
+        rejections["reasons"][name] += count
+      rejections["at_step"] = [a + b for a, b in zip(rejections["at_step"], why["at_step"])]
       for c, (verts, acts, hands, rejected) in zip(chunks, out):
         writer.write_chunk(c, verts, acts, hands, rejected)
         summary["generated"] += len(acts)
@@ -257,13 +266,18 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
   wall = time.perf_counter() - t0
   stats = {"generation": {"wall_s": wall, "world_steps": world_steps,
                           "world_steps_per_s": world_steps / max(wall, 1e-9),
-                          "batch_size": batch_size, "resumed": summary["generated"] < n}}
+                          "batch_size": batch_size, "resumed": summary["generated"] < n,
+                          # this run's rejections (not those of an earlier, resumed part)
+                          "rejected_reasons": rejections["reasons"],
+                          "rejected_at_step": rejections["at_step"]}}
   if getattr(simulator, "max_peak_usage", None):
     # The largest per-batch demand of the MJX buffers: what to size them from next time.
     stats["generation"]["mjx_peak_usage"] = simulator.max_peak_usage
   meta = writer.finalize(stats)
   summary.update(rejected=meta["rejected"], wall_s=wall, world_steps=world_steps,
-                 world_steps_per_s=world_steps / max(wall, 1e-9))
+                 world_steps_per_s=world_steps / max(wall, 1e-9),
+                 rejected_reasons=rejections["reasons"],
+                 rejected_at_step=rejections["at_step"])
   return summary
 
 
@@ -280,6 +294,9 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
   hands = np.zeros((total, l), np.int32)
   attempts = np.zeros(total, np.int64)
   rejected = np.zeros(len(chunks), np.int64)
+  # Why and at which manipulation sequences were rejected (diagnostics for meta.json).
+  reasons = dict.fromkeys(backends.DIVERGENCE_REASONS, 0)
+  at_step = np.zeros(l, np.int64)
   world_steps = 0
   pending = np.arange(total)
   while pending.size:
@@ -301,6 +318,14 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
       world_steps += int(res.world_steps.sum())
       nxt = backends.shift_to_next_frame(res.vertices, a, res.grasped)
       ok = ~res.diverged
+      if not ok.all():
+        why = backends.divergence_reasons(sim_config, res.vertices[~ok], res.max_speed[~ok],
+                                          overflow=res.overflow[~ok])
+        for name, flags in why.items():
+          reasons[name] += int(flags.sum())
+        # A MuJoCo error is the one reason a SimResult does not show.
+        reasons["sim_error"] += int((~np.any(np.stack(list(why.values())), axis=0)).sum())
+        at_step[j] += int((~ok).sum())
       acts[rows, j] = a
       hands[rows, j] = h
       verts[rows, j + 1] = nxt
@@ -323,4 +348,4 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
   for k in range(len(chunks)):
     sel = owner == k
     out.append((verts[sel], acts[sel], hands[sel], int(rejected[k])))
-  return out, world_steps
+  return out, world_steps, {"reasons": reasons, "at_step": at_step.tolist()}
