@@ -173,7 +173,8 @@ def test_divergence_reasons_name_each_cause():
   v[1, 3, 0] = np.nan
   v[2, 0, 2] = 50.0  # beyond max_abs_coord
   speeds = np.array([0.1, 0.1, 0.1, 2.0, 0.1])
-  why = backends.divergence_reasons(cfg, v, speeds, failed=np.array([0, 0, 0, 0, 1], bool))
+  why = backends.divergence_reasons(cfg, v, speeds, failed=np.array([0, 0, 0, 0, 1], bool),
+                                    overflow=np.zeros(5, bool))
   assert set(why) == set(backends.DIVERGENCE_REASONS)
   got = {k: np.nonzero(f)[0].tolist() for k, f in why.items()}
   assert got == {"non_finite": [1], "outside": [2], "not_at_rest": [3], "sim_error": [4],

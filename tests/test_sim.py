@@ -213,7 +213,8 @@ class _FakeSimulator:
     b = out.shape[0]
     return backends.SimResult(vertices=out, grasped=np.ones(b, bool),
                               diverged=np.array([False, True, True]), max_speed=np.zeros(b),
-                              world_steps=np.ones(b, np.int64), overflow=np.zeros(b, bool))
+                              world_steps=np.ones(b, np.int64), overflow=np.zeros(b, bool),
+                              failed=np.zeros(b, bool))
 
 
 def test_batch_step_strict_and_tolerant():

@@ -47,6 +47,9 @@ class SimResult(NamedTuple):
   world_steps: [B] int64, physics steps simulated for each world.
   overflow: [B] bool, an MJX contact/constraint buffer overflowed (always False on
     the CPU backend, whose buffers grow).
+  failed: [B] bool, MuJoCo reported an error for the world (C backend).
+  ``divergence_reasons(config, vertices, max_speed, failed, overflow)`` says which
+  check flagged a diverged world.
   """
 
   vertices: np.ndarray
@@ -55,6 +58,7 @@ class SimResult(NamedTuple):
   max_speed: np.ndarray
   world_steps: np.ndarray
   overflow: np.ndarray
+  failed: np.ndarray
 
 
 class Simulator(Protocol):
@@ -92,23 +96,19 @@ DIVERGENCE_REASONS = ("non_finite", "outside", "not_at_rest", "sim_error", "over
 
 
 def divergence_reasons(config: SimConfig, vertices: np.ndarray, speeds: np.ndarray,
-                       failed: np.ndarray | None = None,
-                       overflow: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                       failed: np.ndarray, overflow: np.ndarray) -> dict[str, np.ndarray]:
   """Per world ``[B]`` bool, why a settled state counts as diverged.
 
   Keys ``DIVERGENCE_REASONS``: non-finite positions or speed; a vertex outside
   ``max_abs_coord``; fastest vertex above ``rest_speed`` after settling (finite states
   only); a MuJoCo error (``failed``); an MJX buffer overflow. A world may have several.
   """
-  b = len(vertices)
   finite = np.all(np.isfinite(vertices), axis=(1, 2)) & np.isfinite(speeds)
   inside = np.all(np.abs(np.nan_to_num(vertices, nan=np.inf)) <= config.max_abs_coord,
                   axis=(1, 2))
-  none = np.zeros(b, bool)
   return {"non_finite": ~finite, "outside": finite & ~inside,
           "not_at_rest": finite & (np.nan_to_num(speeds, nan=np.inf) > config.rest_speed),
-          "sim_error": none if failed is None else np.asarray(failed, bool),
-          "overflow": none if overflow is None else np.asarray(overflow, bool)}
+          "sim_error": np.asarray(failed, bool), "overflow": np.asarray(overflow, bool)}
 
 
 def _checks(config: SimConfig, plan: _Plan, vertices: np.ndarray, speeds: np.ndarray,
@@ -118,7 +118,7 @@ def _checks(config: SimConfig, plan: _Plan, vertices: np.ndarray, speeds: np.nda
   speeds = np.where(plan.grasped, speeds, 0.0)
   reasons = divergence_reasons(config, vertices, speeds, failed, overflow)
   diverged = np.any(np.stack(list(reasons.values())), axis=0)
-  return SimResult(vertices, plan.grasped, diverged, speeds, world_steps, overflow)
+  return SimResult(vertices, plan.grasped, diverged, speeds, world_steps, overflow, failed)
 
 
 class CpuSimulator:

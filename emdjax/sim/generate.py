@@ -245,12 +245,9 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
   try:
     for first in range(writer.chunks_done, writer.num_chunks, pool_chunks):
       chunks = list(range(first, min(first + pool_chunks, writer.num_chunks)))
-      out, steps, why = _generate_pool(writer, chunks, simulator, flat, sim_config, g,
-                                       batch_size)
+      out, steps = _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size,
+                                  rejections)
       world_steps += steps
-      for name, count in why["reasons"].items():
-        rejections["reasons"][name] += count
-      rejections["at_step"] = [a + b for a, b in zip(rejections["at_step"], why["at_step"])]
       for c, (verts, acts, hands, rejected) in zip(chunks, out):
         writer.write_chunk(c, verts, acts, hands, rejected)
         summary["generated"] += len(acts)
@@ -281,8 +278,12 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
   return summary
 
 
-def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
-  """Simulates the sequences of ``chunks`` together; returns per-chunk arrays."""
+def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, rejections):
+  """Simulates the sequences of ``chunks`` together; returns per-chunk arrays.
+
+  Each rejection is added to ``rejections`` (``reasons``: counts per divergence
+  reason; ``at_step``: counts per manipulation index), in place.
+  """
   l = g.length
   sizes = [writer.chunk_slice(c).stop - writer.chunk_slice(c).start for c in chunks]
   draws = [_Draws(rng.numpy_rng(g.seed, "data", c), s, g) for c, s in zip(chunks, sizes)]
@@ -294,9 +295,6 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
   hands = np.zeros((total, l), np.int32)
   attempts = np.zeros(total, np.int64)
   rejected = np.zeros(len(chunks), np.int64)
-  # Why and at which manipulation sequences were rejected (diagnostics for meta.json).
-  reasons = dict.fromkeys(backends.DIVERGENCE_REASONS, 0)
-  at_step = np.zeros(l, np.int64)
   world_steps = 0
   pending = np.arange(total)
   while pending.size:
@@ -319,13 +317,12 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
       nxt = backends.shift_to_next_frame(res.vertices, a, res.grasped)
       ok = ~res.diverged
       if not ok.all():
-        why = backends.divergence_reasons(sim_config, res.vertices[~ok], res.max_speed[~ok],
-                                          overflow=res.overflow[~ok])
+        bad = ~ok
+        why = backends.divergence_reasons(sim_config, res.vertices[bad], res.max_speed[bad],
+                                          res.failed[bad], res.overflow[bad])
         for name, flags in why.items():
-          reasons[name] += int(flags.sum())
-        # A MuJoCo error is the one reason a SimResult does not show.
-        reasons["sim_error"] += int((~np.any(np.stack(list(why.values())), axis=0)).sum())
-        at_step[j] += int((~ok).sum())
+          rejections["reasons"][name] += int(flags.sum())
+        rejections["at_step"][j] += int(bad.sum())
       acts[rows, j] = a
       hands[rows, j] = h
       verts[rows, j + 1] = nxt
@@ -348,4 +345,4 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size):
   for k in range(len(chunks)):
     sel = owner == k
     out.append((verts[sel], acts[sel], hands[sel], int(rejected[k])))
-  return out, world_steps, {"reasons": reasons, "at_step": at_step.tolist()}
+  return out, world_steps
