@@ -24,6 +24,7 @@ import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 from emdjax import configs  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.model.config import CONV_IMPLS  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.train import trainer  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 _CONFIG = flags.DEFINE_string("config", "C4", "paper configuration: C0..C7 or C4-occ")
@@ -44,7 +45,7 @@ _FEATURES = flags.DEFINE_list("features", None, "encoder feature maps (small tes
 _M_LAYERS = flags.DEFINE_integer("m_layers", None, "layers of M (Table 1 count)")
 _VOXEL_SHAPE = flags.DEFINE_list("voxel_shape", None, "voxel grid X,Y,Z (model and data)")
 _PROGRESS = flags.DEFINE_boolean("progress", True, "show a progress bar")
-_CONV_IMPL = flags.DEFINE_enum("conv_impl", None, ["auto", "xla", "gemm"],
+_CONV_IMPL = flags.DEFINE_enum("conv_impl", None, list(CONV_IMPLS),
                                "how E's and D's convolutions run (speed only; default: auto)")
 _UNROLL = flags.DEFINE_integer("scan_unroll", None, "lax.scan unroll of a call's steps")
 _TIME_LIMIT = flags.DEFINE_float("time_limit_s", None, "stop cleanly (validate, checkpoint) "

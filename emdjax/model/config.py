@@ -7,6 +7,9 @@ import dataclasses
 from emdjax import _validate as v
 
 
+CONV_IMPLS = ("auto", "xla", "gemm")  # ModelConfig.conv_impl values (layers.resolve_impl)
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
   """Encoder / manipulator / decoder architecture. Defaults: the paper's C4.
@@ -53,7 +56,7 @@ class ModelConfig:
     v.positive(self, "conv_init", "m_init", "action_init")
     v.one_of(self, "upsample", ("transpose", "resize"))
     v.one_of(self, "decoder_output", ("tanh", "clip"))
-    v.one_of(self, "conv_impl", ("auto", "xla", "gemm"))
+    v.one_of(self, "conv_impl", CONV_IMPLS)
 
   @property
   def latent_size(self) -> int:

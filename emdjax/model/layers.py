@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from emdjax.model.config import CONV_IMPLS
+
 _DIMS = ("NDHWC", "DHWIO", "NDHWC")
 KERNEL = 3  # Table 1: 3x3x3 in every layer of E and D
 
@@ -87,11 +89,7 @@ class PeriodicConv(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     kernel, bias = _kernel_and_bias(self, x.shape[-1])
-    if resolve_impl(self.impl) == "gemm":
-      return conv_gemm(x, kernel, self.strides) + bias
-    y = jax.lax.conv_general_dilated(periodic_pad(x), kernel, self.strides, "VALID",
-                                     dimension_numbers=_DIMS)
-    return y + bias
+    return _periodic_conv(x, kernel, self.strides, resolve_impl(self.impl)) + bias
 
 
 class PeriodicUpConv(nn.Module):
@@ -122,11 +120,7 @@ class PeriodicUpConv(nn.Module):
     if self.mode == "resize" or factors == (1, 1, 1):
       for axis, f in enumerate(factors):
         x = jnp.repeat(x, f, axis=axis + 1)
-      if impl == "gemm":
-        y = conv_gemm(x, kernel, (1, 1, 1))
-      else:
-        y = jax.lax.conv_general_dilated(periodic_pad(x), kernel, (1, 1, 1), "VALID",
-                                         dimension_numbers=_DIMS)
+      y = _periodic_conv(x, kernel, (1, 1, 1), impl)
     elif self.mode == "transpose" and impl == "gemm":
       y = up_conv_gemm(x, kernel, factors)
     elif self.mode == "transpose":
@@ -146,7 +140,7 @@ class PeriodicUpConv(nn.Module):
     return y + bias
 
 
-IMPLS = ("auto", "xla", "gemm")
+IMPLS = CONV_IMPLS
 # What "auto" picks per JAX platform, by measurement (experiments/benchmark.py
 # --task=train_parts; BUILD_NOTES.md "Convolutions as GEMMs"); unlisted platforms: "xla".
 AUTO_IMPL = {"cpu": "gemm"}
@@ -157,6 +151,15 @@ def resolve_impl(impl: str) -> str:
   if impl not in IMPLS:
     raise ValueError(f"convolution impl must be one of {IMPLS}, got {impl!r}")
   return AUTO_IMPL.get(jax.default_backend(), "xla") if impl == "auto" else impl
+
+
+def _periodic_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
+                   impl: str) -> jax.Array:
+  """The 3x3x3 convolution of ``PeriodicConv`` (no bias) by a resolved ``impl``."""
+  if impl == "gemm":
+    return conv_gemm(x, kernel, strides)
+  return jax.lax.conv_general_dilated(periodic_pad(x), kernel, strides, "VALID",
+                                      dimension_numbers=_DIMS)
 
 
 def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int]) -> jax.Array:
