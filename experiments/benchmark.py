@@ -47,6 +47,9 @@ _NJMAX = flags.DEFINE_integer("njmax", None, "mjx constraint rows per world")
 _GRAPH_MIN = flags.DEFINE_integer("xla_gpu_graph_min_graph_size", None,
                                   "XLA GPU compiler option (the MJX warp benchmark uses 1)")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the random manipulations")
+_GRAPH_MODE = flags.DEFINE_list(
+    "graph_mode", ["default"], "sim, mjx: CUDA graph modes to time, 'default' (MJX's "
+    "choice) or names of emdjax.sim.backends.GRAPH_MODES")
 
 
 def _peak_memory() -> dict:
@@ -86,52 +89,57 @@ def sim_task() -> list[dict]:
   """World-steps/s per grid and batch size."""
   from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
   rows = []
-  for grid in map(int, _GRID.value):
-    for worlds in map(int, _WORLDS.value):
-      config = SimConfig(grid=grid, timestep=_TIMESTEP.value, solver_iterations=_ITERS.value,
-                         ls_iterations=_LS.value,
-                         settle_frames=0 if _STEPS.value > 0 else SimConfig.settle_frames)
-      options = {}
-      if _BACKEND.value == "cpu":
-        options["nthread"] = _NTHREAD.value
-      else:
-        options["raise_on_overflow"] = False
-        if _NACON.value:
-          options["naconmax_per_world"] = _NACON.value
-        if _NJMAX.value:
-          options["njmax"] = _NJMAX.value
-        if _GRAPH_MIN.value is not None:
-          options["compiler_options"] = {
-              "xla_gpu_graph_min_graph_size": _GRAPH_MIN.value}
-      t0 = time.perf_counter()
-      sim = backends.make_simulator(config, _BACKEND.value, batch_size=worlds, **options)
-      x, a = _workload(config, worlds, _STEPS.value, _SEED.value)
+  modes = [None if m == "default" else m for m in _GRAPH_MODE.value]
+  if _BACKEND.value == "cpu":
+    modes = [None]
+  for grid, worlds, mode in itertools.product(map(int, _GRID.value),
+                                              map(int, _WORLDS.value), modes):
+    config = SimConfig(grid=grid, timestep=_TIMESTEP.value, solver_iterations=_ITERS.value,
+                       ls_iterations=_LS.value,
+                       settle_frames=0 if _STEPS.value > 0 else SimConfig.settle_frames)
+    options = {}
+    if _BACKEND.value == "cpu":
+      options["nthread"] = _NTHREAD.value
+    else:
+      options["raise_on_overflow"] = False
+      if _NACON.value:
+        options["naconmax_per_world"] = _NACON.value
+      if _NJMAX.value:
+        options["njmax"] = _NJMAX.value
+      if mode is not None:
+        options["graph_mode"] = mode
+      if _GRAPH_MIN.value is not None:
+        options["compiler_options"] = {
+            "xla_gpu_graph_min_graph_size": _GRAPH_MIN.value}
+    t0 = time.perf_counter()
+    sim = backends.make_simulator(config, _BACKEND.value, batch_size=worlds, **options)
+    x, a = _workload(config, worlds, _STEPS.value, _SEED.value)
+    res = sim.simulate(x, a)
+    first = time.perf_counter() - t0
+    times, overflow, diverged = [], bool(res.overflow.any()), int(res.diverged.sum())
+    for _ in range(_REPEATS.value):
+      t = time.perf_counter()
       res = sim.simulate(x, a)
-      first = time.perf_counter() - t0
-      times, overflow, diverged = [], bool(res.overflow.any()), int(res.diverged.sum())
-      for _ in range(_REPEATS.value):
-        t = time.perf_counter()
-        res = sim.simulate(x, a)
-        times.append(time.perf_counter() - t)
-        overflow |= bool(res.overflow.any())
-      wall = float(np.median(times)) if times else first
-      steps = int(res.world_steps.sum())
-      padded = int(res.world_steps.max()) * worlds
-      row = {
-          "backend": _BACKEND.value, "grid": grid, "vertices": config.num_vertices,
-          "worlds": worlds, "timestep": config.timestep,
-          "solver_iterations": config.solver_iterations, "ls_iterations": config.ls_iterations,
-          "steps_per_world": int(res.world_steps.max()), "world_steps": steps,
-          "wall_s": wall, "world_steps_per_s": steps / wall,
-          "vertex_steps_per_s": steps * config.num_vertices / wall,
-          "padded_world_steps_per_s": padded / wall,
-          "first_call_s": first, "overflow": overflow, "diverged": diverged,
-          "naconmax_per_world": getattr(sim, "naconmax_per_world", None),
-          "njmax": getattr(sim, "njmax", None),
-          "buffer_peaks": getattr(sim, "peak_usage", None), **_peak_memory(),
-      }
-      rows.append(row)
-      print(json.dumps(row), flush=True)
+      times.append(time.perf_counter() - t)
+      overflow |= bool(res.overflow.any())
+    wall = float(np.median(times)) if times else first
+    steps = int(res.world_steps.sum())
+    padded = int(res.world_steps.max()) * worlds
+    row = {
+        "backend": _BACKEND.value, "grid": grid, "vertices": config.num_vertices,
+        "worlds": worlds, "graph_mode": mode or "default", "timestep": config.timestep,
+        "solver_iterations": config.solver_iterations, "ls_iterations": config.ls_iterations,
+        "steps_per_world": int(res.world_steps.max()), "world_steps": steps,
+        "wall_s": wall, "world_steps_per_s": steps / wall,
+        "vertex_steps_per_s": steps * config.num_vertices / wall,
+        "padded_world_steps_per_s": padded / wall,
+        "first_call_s": first, "overflow": overflow, "diverged": diverged,
+        "naconmax_per_world": getattr(sim, "naconmax_per_world", None),
+        "njmax": getattr(sim, "njmax", None), "oom_shrinks": getattr(sim, "shrinks", 0),
+        "buffer_peaks": getattr(sim, "peak_usage", None), **_peak_memory(),
+    }
+    rows.append(row)
+    print(json.dumps(row), flush=True)
   return rows
 
 

@@ -23,6 +23,7 @@ from absl import flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from emdjax.sim import backends  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.sim import generate  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.sim.config import GenerateConfig, SimConfig  # pylint: disable=g-import-not-at-top,wrong-import-position
 
@@ -35,6 +36,8 @@ _POOL = flags.DEFINE_integer("pool_chunks", None, "chunks simulated together "
 _NTHREAD = flags.DEFINE_integer("nthread", 0, "cpu backend threads (0: all CPUs)")
 _NACON = flags.DEFINE_integer("naconmax_per_world", None, "mjx contact buffer per world")
 _NJMAX = flags.DEFINE_integer("njmax", None, "mjx constraint rows per world")
+_GRAPH_MODE = flags.DEFINE_enum("graph_mode", None, list(backends.GRAPH_MODES),
+                                "mjx CUDA graph mode (default: MJX's choice)")
 _PROGRESS = flags.DEFINE_bool("progress", True, "show a progress bar")
 _DEVICES = flags.DEFINE_string(
     "devices", None, "split every simulator call over devices: mjx, 'all', a count "
@@ -75,6 +78,8 @@ def main(argv):
       options["naconmax_per_world"] = _NACON.value
     if _NJMAX.value:
       options["njmax"] = _NJMAX.value
+    if _GRAPH_MODE.value:
+      options["graph_mode"] = _GRAPH_MODE.value
   summary = generate.generate(_OUT.value, sim_config, gen_config, backend=_BACKEND.value,
                               batch_size=_BATCH.value, progress=_PROGRESS.value,
                               pool_chunks=_POOL.value, backend_options=options,

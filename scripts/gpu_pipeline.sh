@@ -18,7 +18,7 @@ set -u
 WORK=${WORK:-/tmp/emdjax_gpu}
 DEADLINE_S=${DEADLINE_S:-1400}
 EVAL_RESERVE_S=${EVAL_RESERVE_S:-330}
-BATCH=${BATCH:-725}
+BATCH=${BATCH:-512}
 PER_KIND=${PER_KIND:-30}
 start=$(date +%s)
 deadline=$((start + DEADLINE_S))
@@ -45,12 +45,22 @@ fi
 log "generate: batch $BATCH"
 # GEN_POOL: chunks of 50 sequences simulated (and then written) together; the default
 # pools all of them (fewest batches), a smaller pool writes the dataset in parts.
-python3 experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
-   ${GEN_POOL:+--pool_chunks=$GEN_POOL} ${GEN_FLAGS:-} > "$WORK/results/generate.log" 2>&1
-log "generate rc=$? $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
+# A failed run is resumed once (the generator keeps the chunks it wrote and finishes
+# the same dataset), while at least half the time is left.
+for attempt in 1 2; do
+  python3 experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
+     ${GEN_POOL:+--pool_chunks=$GEN_POOL} ${GEN_FLAGS:-} >> "$WORK/results/generate.log" 2>&1
+  rc=$?
+  log "generate (attempt $attempt) rc=$rc $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
+  [ $rc -eq 0 ] || [ "$(left)" -lt $((DEADLINE_S / 2)) ] && break
+done
 mkdir -p "$WORK/export/warp"
 tar czf - -C ~/.cache warp 2>/dev/null | split -b 15M - "$WORK/export/warp/warp_cache.tgz."
 log "Warp cache saved: $(du -sh "$WORK/export/warp" | cut -f1)"
+if [ $rc -ne 0 ]; then
+  # No dataset: nothing below can run (the Warp cache above is still worth keeping).
+  log "generation failed: stopping"; touch "$WORK/DONE"; exit 1
+fi
 python3 experiments/pack_dataset.py --src="$WORK/data" --dst="$WORK/export/dataset" \
    > "$WORK/results/pack.log" 2>&1
 log "pack rc=$? $(du -sh "$WORK/export/dataset" 2>/dev/null | cut -f1)"

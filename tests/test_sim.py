@@ -204,6 +204,81 @@ def test_mjx_overflow_is_flagged():
     backends.make_simulator(cfg, "mjx", batch_size=1, grow_factor=1.0)
 
 
+def _oom_once_simulator(monkeypatch, cfg, batch_size, fail_at_or_above):
+  """An MJX simulator whose ``_run`` raises Warp's out-of-memory error for batches of
+  ``fail_at_or_above`` worlds or more and otherwise returns the start state at rest
+  (no Warp step runs), recording the batch size of every call."""
+  pytest.importorskip("warp")
+  sim = backends.make_simulator(cfg, "mjx", batch_size=batch_size)
+  calls = []
+
+  def fake_run(schedule, steps):
+    del steps
+    n = schedule[0].shape[0]
+    calls.append(n)
+    if n >= fail_at_or_above:
+      raise RuntimeError("Graph creation error: Warp CUDA error 2: out of memory (in "
+                         "function wp_cuda_graph_create_exec)")
+    qpos = np.asarray(schedule[0], np.float64)
+    return qpos, qpos * 0, np.zeros(n, np.int32), np.zeros(3, np.int64)
+
+  monkeypatch.setattr(sim, "_run", fake_run)
+  return sim, calls
+
+
+def test_mjx_out_of_memory_halves_the_batch(monkeypatch):
+  cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
+  flat = cloth.flat_vertices(cfg)
+  x = np.stack([flat + [0.01 * k, 0, 0] for k in range(5)])
+  acts = np.array([[9.0, 9.0, 9.0, 9.0, 0.1, 0.0]] * 5)  # off the cloth: grasps nothing
+  sim, calls = _oom_once_simulator(monkeypatch, cfg, batch_size=8, fail_at_or_above=4)
+  with pytest.warns(RuntimeWarning, match=r"batch of 8 worlds ran out of device memory"):
+    res = sim.simulate(x, acts)
+  # 8 fails, 4 fails, then batches of 2: [2, 2, 1 padded to 2].
+  assert calls == [8, 4, 2, 2, 2]
+  assert sim.batch_size == 2 and sim.shrinks == 2
+  np.testing.assert_allclose(res.vertices, x, atol=1e-6)  # every world, in input order
+  assert not res.overflow.any() and len(res.diverged) == 5
+
+
+def test_mjx_out_of_memory_gives_up_after_max_shrink(monkeypatch):
+  cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
+  flat = cloth.flat_vertices(cfg)
+  acts = np.array([[9.0, 9.0, 9.0, 9.0, 0.1, 0.0]])
+  sim, calls = _oom_once_simulator(monkeypatch, cfg, batch_size=8, fail_at_or_above=1)
+  sim.max_shrink = 1
+  with pytest.warns(RuntimeWarning, match="ran out of device memory"):
+    with pytest.raises(RuntimeError, match="out of memory"):
+      sim.simulate(flat[None], acts)
+  assert calls == [8, 4]
+  # Other errors are never retried.
+  sim2, calls2 = _oom_once_simulator(monkeypatch, cfg, batch_size=4, fail_at_or_above=99)
+  monkeypatch.setattr(sim2, "_run", lambda *a: (_ for _ in ()).throw(ValueError("bad")))
+  with pytest.raises(ValueError, match="bad"):
+    sim2.simulate(flat[None], acts)
+  assert sim2.batch_size == 4 and sim2.shrinks == 0
+
+
+def test_out_of_memory_errors_are_recognised():
+  assert backends.is_out_of_memory(RuntimeError("Warp CUDA error 2: out of memory"))
+  assert backends.is_out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory "
+                                                "while trying to allocate 4.0GiB"))
+  assert not backends.is_out_of_memory(RuntimeError("MJX buffer overflow (bits 4)"))
+  assert not backends.is_out_of_memory(ValueError("room for more"))
+  backends.clear_graph_cache()  # no graphs captured: a no-op, never an error
+
+
+def test_mjx_graph_mode_is_checked():
+  pytest.importorskip("warp")
+  cfg = SimConfig(grid=5)
+  with pytest.raises(ValueError, match="graph_mode must be None or one of"):
+    backends.make_simulator(cfg, "mjx", batch_size=1, graph_mode="cuda")
+  with pytest.raises(ValueError, match="max_shrink"):
+    backends.make_simulator(cfg, "mjx", batch_size=1, max_shrink=-1)
+  sim = backends.make_simulator(cfg, "mjx", batch_size=1, graph_mode="none")
+  assert sim.graph_mode == "none"
+
+
 class _FakeSimulator:
   """Moves every world by +1 m in x; world 1 blows up (NaN), world 2 is 'not at rest'."""
 

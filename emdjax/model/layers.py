@@ -142,8 +142,10 @@ class PeriodicUpConv(nn.Module):
 
 IMPLS = CONV_IMPLS
 # What "auto" picks per JAX platform, by measurement (experiments/benchmark.py
-# --task=train_parts; BUILD_NOTES.md "Convolutions as GEMMs"); unlisted platforms: "xla".
-AUTO_IMPL = {"cpu": "gemm"}
+# --task=train_parts; BUILD_NOTES.md "Convolutions as GEMMs"): the whole C4 training
+# step took 4.8 s (xla) vs 0.35 s (gemm) on the 2-core CPU and 13.8 ms vs 1.77 ms on
+# one H100 (session 4); unlisted platforms: "xla".
+AUTO_IMPL = {"cpu": "gemm", "gpu": "gemm"}
 
 
 def resolve_impl(impl: str) -> str:

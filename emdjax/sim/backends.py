@@ -204,8 +204,12 @@ class MjxSimulator:
   ``raise_on_overflow``, raises. FACTS.md measured about 1.7 V contacts and 6.5 V
   rows per world (V vertices) for a single lifted corner of a 41 x 41 cloth; the
   first full dataset run on an H100 (21 x 21, 725 worlds) overflowed the broadphase
-  at 2.5 V contacts per world once folded, multi-layer states appeared, so the
-  default is 6 V contacts and 8 V rows (BUILD_NOTES.md, "GPU run").
+  at 2.5 V contacts per world once folded, multi-layer states appeared; the second
+  (session 4) overflowed 6 V with a broadphase demand of 6.3 V per world (2,795 for
+  V = 441) in the first manipulation of 725 worlds, while 512 random manipulations
+  from the flat state peaked at 3.3 V. So the default is 10 V contacts (1.6x the
+  highest demand measured) and 8 V rows (measured peak: 4.2 V); BUILD_NOTES.md,
+  "GPU run".
 
   Growing buffers (``grow_on_overflow``, default on): every step records the peak
   demand of the pooled contact counters (``ncollision``, ``nacon``) and of the
@@ -217,6 +221,18 @@ class MjxSimulator:
 
   ``device``: the JAX device holding the model and every batch (default: the first);
   ``emdjax.sim.sharded`` builds one simulator per device.
+
+  CUDA graphs (``graph_mode``, one of ``GRAPH_MODES``; default ``None`` = MJX's
+  choice, ``"warp"`` on a GPU): in ``"warp"`` mode Warp captures one CUDA graph per
+  set of buffer addresses its FFI calls see and keeps up to 32 of them, each holding
+  its own scratch memory. The first full-size H100 dataset run (725 worlds, buffers
+  grown to 5,590 contacts per world) died in ``wp_cuda_graph_create_exec`` with
+  "out of memory" while 512 worlds with the same buffers had run with a 1.3 GB
+  device peak. So every batch ends by dropping the captured graphs
+  (``warp.clear_jax_callable_graph_cache``: they are recaptured, in milliseconds,
+  by the next batch), and with ``shrink_on_oom`` (default on) a batch that fails
+  with an out-of-memory error is run again as two batches of half the size (a new
+  program for the new ``batch_size``, which stays), at most ``max_shrink`` times.
   """
 
   backend = "mjx"
@@ -225,7 +241,9 @@ class MjxSimulator:
                naconmax_per_world: int | None = None, njmax: int | None = None,
                chunk_steps: int | None = None, raise_on_overflow: bool = True,
                compiler_options: dict | None = None, grow_on_overflow: bool = True,
-               grow_factor: float = 2.0, max_regrow: int = 3, device: Any = None):
+               grow_factor: float = 2.0, max_regrow: int = 3, device: Any = None,
+               graph_mode: str | None = None, shrink_on_oom: bool = True,
+               max_shrink: int = 3):
     import jax  # pylint: disable=g-import-not-at-top
     from mujoco import mjx  # pylint: disable=g-import-not-at-top
 
@@ -234,7 +252,7 @@ class MjxSimulator:
     v = config.num_vertices
     self.config = config
     self.batch_size = batch_size
-    self.naconmax_per_world = naconmax_per_world or 6 * v
+    self.naconmax_per_world = naconmax_per_world or 10 * v
     self.njmax = njmax or 8 * v
     steps_per_frame = int(np.ceil(config.frame_dt / config.timestep - 1e-9))
     self.chunk_steps = chunk_steps or steps_per_frame
@@ -246,6 +264,15 @@ class MjxSimulator:
       raise ValueError(f"grow_factor must be > 1, got {grow_factor!r}")
     if not isinstance(max_regrow, int) or max_regrow < 0:
       raise ValueError(f"max_regrow must be an integer >= 0, got {max_regrow!r}")
+    if not isinstance(max_shrink, int) or max_shrink < 0:
+      raise ValueError(f"max_shrink must be an integer >= 0, got {max_shrink!r}")
+    if graph_mode is not None and graph_mode not in GRAPH_MODES:
+      raise ValueError(f"graph_mode must be None or one of {GRAPH_MODES}, got "
+                       f"{graph_mode!r}")
+    self.graph_mode = graph_mode
+    self.shrink_on_oom = shrink_on_oom
+    self.max_shrink = max_shrink
+    self.shrinks = 0
     self.raise_on_overflow = raise_on_overflow
     self.grow_on_overflow = grow_on_overflow
     self.grow_factor = float(grow_factor)
@@ -255,7 +282,7 @@ class MjxSimulator:
     # MuJoCo Warp refuses the flag (it never auto-resets a world anyway).
     self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     self.rest = cloth.vertex_rest_positions(self.model, config)
-    mx = mjx.put_model(self.model, impl="warp")
+    mx = mjx.put_model(self.model, impl="warp", **_graph_mode_arg(graph_mode))
     # Silence MuJoCo Warp's per-step overflow prints: the overflow bits are read back
     # and reported once per batch below (the prints gave 13.5 M log lines in one
     # overflowing H100 run), and the iteration-limit ones are expected with a small
@@ -340,7 +367,15 @@ class MjxSimulator:
                 jnp.asarray(total, jnp.int32))
     schedule = jax.device_put(schedule, self.device)
     for attempt in range(self.max_regrow + 1):
-      qpos, qvel, bits, peak = self._run(schedule, int(total.max(initial=0)))
+      try:
+        qpos, qvel, bits, peak = self._run(schedule, int(total.max(initial=0)))
+      except Exception as e:  # pylint: disable=broad-except
+        if not (self.shrink_on_oom and n > 1 and self.shrinks < self.max_shrink
+                and is_out_of_memory(e)):
+          raise
+        del schedule
+        self._shrink(e)
+        return self.simulate(vertices, actions)
       bits = bits[:b]
       overflow = bits != 0
       if not overflow.any() or not self.grow_on_overflow or attempt == self.max_regrow:
@@ -374,12 +409,28 @@ class MjxSimulator:
     # Fetch only what is needed: the whole Data holds large constraint buffers.
     qpos, qvel, bits, peak = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1],
                                              carry[2]))
+    del carry
+    clear_graph_cache()
     peak = np.asarray(peak, np.int64)
     self.peak_usage = {
         "ncollision": int(peak[0]), "nacon": int(peak[1]), "nefc": int(peak[2]),
         "naconmax": self.naconmax_per_world * n, "njmax": self.njmax}
     return (np.asarray(qpos, np.float64), np.asarray(qvel, np.float64),
             np.asarray(bits), peak)
+
+  def _shrink(self, error: Exception) -> None:
+    """Halves ``batch_size`` after an out-of-memory ``error`` (see the class doc)."""
+    import gc  # pylint: disable=g-import-not-at-top
+    old = self.batch_size
+    self.batch_size = max(1, old // 2)
+    self.shrinks += 1
+    clear_graph_cache()
+    gc.collect()
+    first = str(error).strip().splitlines()[0][:200] if str(error).strip() else ""
+    warnings.warn(
+        f"MJX batch of {old} worlds ran out of device memory ({type(error).__name__}: "
+        f"{first}); running it as batches of {self.batch_size}", RuntimeWarning,
+        stacklevel=3)
 
   def _grow(self, bits: np.ndarray, peak: np.ndarray) -> None:
     """Grows the buffers named by the overflow ``bits`` by ``grow_factor``.
@@ -404,6 +455,38 @@ class MjxSimulator:
         f"{old[1]} -> {self.njmax}", RuntimeWarning, stacklevel=3)
 
 
+# CUDA graph capture modes of MJX warp (``warp.JaxCallableGraphMode`` names, lower
+# case); ``None`` leaves MJX's default ("warp" on a GPU, "jax" on Warp's CPU device).
+GRAPH_MODES = ("none", "jax", "warp", "warp_staged", "warp_staged_ex")
+
+
+def _graph_mode_arg(graph_mode: str | None) -> dict:
+  """``mjx.put_model`` keyword for ``graph_mode`` (empty for MJX's default)."""
+  if graph_mode is None:
+    return {}
+  import warp  # pylint: disable=g-import-not-at-top
+  return {"graph_mode": getattr(warp.JaxCallableGraphMode, graph_mode.upper())}
+
+
+def clear_graph_cache() -> None:
+  """Drops the CUDA graphs Warp captured for its JAX calls (and their scratch
+  memory); a no-op without Warp or where nothing was captured."""
+  try:
+    import warp  # pylint: disable=g-import-not-at-top
+  except ImportError:
+    return
+  clear = getattr(warp, "clear_jax_callable_graph_cache", None)
+  if clear is not None:
+    clear()
+
+
+def is_out_of_memory(error: BaseException) -> bool:
+  """Whether ``error`` (a Warp, CUDA or XLA error) says the device ran out of
+  memory (XLA: RESOURCE_EXHAUSTED; CUDA/Warp: "out of memory")."""
+  text = f"{type(error).__name__}: {error}".lower()
+  return "out of memory" in text or "resource_exhausted" in text or "oom" in text.split()
+
+
 def make_simulator(config: SimConfig, backend: str = "cpu", batch_size: int | None = None,
                    **backend_options: Any) -> Simulator:
   """A batched cloth simulator.
@@ -412,7 +495,8 @@ def make_simulator(config: SimConfig, backend: str = "cpu", batch_size: int | No
     config: the cloth and motion parameters.
     backend: ``"cpu"`` (C MuJoCo on threads; option ``nthread``, 0 = all CPUs) or
       ``"mjx"`` (MJX warp; options ``naconmax_per_world``, ``njmax``, ``chunk_steps``,
-      ``raise_on_overflow``, ``compiler_options``; see ``MjxSimulator``).
+      ``raise_on_overflow``, ``compiler_options``, ``graph_mode``, ``shrink_on_oom``;
+      see ``MjxSimulator``).
     batch_size: worlds per call; required for ``"mjx"`` (one compiled program per
       batch size; shorter inputs are padded with no-grasp worlds).
     **backend_options: passed to the backend.
