@@ -155,6 +155,8 @@ _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode
 _PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
 _PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patience (default: "
                                  "the configuration's; = max iterations times a full search)")
+_GRAD_MODE = flags.DEFINE_list("grad_mode", ["reverse", "forward"], "plan: action-gradient "
+                                "modes to time (PlanConfig.grad_mode)")
 _CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts: "
                                 "ModelConfig.conv_impl values to time")
 _PAPER_STEPS = 1_250_000
@@ -342,7 +344,9 @@ def plan_task() -> list[dict]:
   vox = lambda *b: (gen.uniform(size=b + shape) > 0.93).astype(np.float32)
   key = rng.stream(_SEED.value, "plan")
   rows = []
-  for n in map(int, _PLAN_LENGTHS.value):
+  base = pc
+  for n, grad_mode in itertools.product(map(int, _PLAN_LENGTHS.value), _GRAD_MODE.value):
+    pc = dataclasses.replace(base, grad_mode=grad_mode)
     flops = planner.plan_flops(e.model, n, pc)
     start, goal = jax.device_put(vox()), jax.device_put(vox())
     first, times = _timed(lambda r: planner.plan(model, params, start, goal, n,
@@ -350,7 +354,8 @@ def plan_task() -> list[dict]:
                           max(_REPEATS.value, 20))
     iters = int(planner.plan(model, params, start, goal, n, key, pc).iterations)
     lat = float(np.median(times))
-    rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "n": n, "tasks": 1,
+    rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "grad_mode": grad_mode,
+                 "n": n, "tasks": 1,
                  "first_call_s": first, "latency_ms": 1e3 * lat,
                  "latency_std_ms": 1e3 * float(np.std(times)), "iterations": iters,
                  "gflop_per_plan_max": flops.max_total / 1e9,
@@ -363,7 +368,8 @@ def plan_task() -> list[dict]:
           model, params, starts, goals, n, jax.random.split(jax.random.fold_in(key, r), b),
           pc).plan, _REPEATS.value)
       wall = float(np.median(times))
-      rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode, "n": n,
+      rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode,
+                   "grad_mode": grad_mode, "n": n,
                    "tasks": b, "first_call_s": first, "plans_per_s": b / wall,
                    "gflop_per_plan_max": flops.max_total / 1e9,
                    "achieved_tflops": b * flops.max_total / wall / 1e12,

@@ -241,6 +241,71 @@ def test_plan_flops_formula():
   assert v.per_iteration == 2 * 4 * 18 + 2 * 10
   with pytest.raises(ValueError, match="decoder_flops"):
     planner.plan_flops([(4, 3)], 1, PlanConfig(mode="voxel"))
+  fwd = planner.plan_flops(ModelConfig(), 3, dataclasses.replace(CFG, grad_mode="forward"))
+  assert fwd.per_iteration == 10 * 19 * 3 * 2 * s and fwd.setup == f.setup
+  vf = planner.plan_flops([(4, 3), (3, 2)], 2,
+                          PlanConfig(mode="voxel", num_instances=1, grad_mode="forward"),
+                          decoder_flops=10)
+  assert vf.per_iteration == 13 * (2 * 2 * 18 + 10)
+
+
+def test_forward_grad_equals_reverse_grad():
+  # A non-linear scalar function of a [n, 6] plan, with an extra argument.
+  def fun(x, scale):
+    w = jnp.asarray(np.random.default_rng(0).normal(size=(6, 5)), x.dtype)
+    return scale * jnp.sum(jnp.tanh(x @ w) ** 2) + jnp.sum(jnp.sin(x))
+
+  with jax.enable_x64(True):
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(3, 6)), jnp.float64)
+    v_rev, g_rev = jax.value_and_grad(fun)(x, 0.7)
+    v_fwd, g_fwd = planner.value_and_forward_grad(fun)(x, 0.7)
+    assert g_fwd.shape == x.shape and g_fwd.dtype == x.dtype
+    np.testing.assert_allclose(v_fwd, v_rev, rtol=1e-14)
+    np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("mode", ["latent", "voxel"])
+def test_forward_grad_mode_gives_the_same_plans(mode):
+  # Through the toy model (tanh, and the straight-through discretization of
+  # layers.discretize on the latent) both gradient modes make the same iRprop- moves:
+  # only the gradient's sign is used, and the two agree to float32 rounding.
+  true = _true_actions(4, 2)
+  start, goal = _task(4, true)
+  cfg = PlanConfig(max_iterations=40, patience=40, num_instances=3, mode=mode)
+  rev = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(4), cfg)
+  fwd = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(4),
+                     dataclasses.replace(cfg, grad_mode="forward"))
+  assert int(fwd.iterations) == int(rev.iterations)
+  np.testing.assert_allclose(fwd.losses, rev.losses, rtol=1e-4, atol=1e-9)
+  np.testing.assert_allclose(fwd.instance_plans, rev.instance_plans, atol=1e-5)
+  with pytest.raises(ValueError, match="grad_mode"):
+    PlanConfig(grad_mode="backward")
+
+
+def test_forward_grad_mode_through_the_real_model():
+  # A small real E M D (discretization on): the action gradient of the latent loss by
+  # forward mode equals reverse mode.
+  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
+  cfg = ModelConfig(features=(2, 2, 4, 4, 4, 8), m_layers=3)
+  model = emd.make_model(cfg)
+  params = emd.init(jax.random.key(0), cfg)
+  rng = np.random.default_rng(0)
+  vox = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  goal = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  c0, cg = model.encode(params, vox), model.encode(params, goal)
+  actions = planner.initial_plans(jax.random.key(1), 2, CFG)[0]
+
+  def loss(a):
+    c = c0
+    for t in range(a.shape[0]):
+      c = model.manipulate(params, c, a[t])
+    return jnp.mean((c - cg) ** 2)
+
+  v_rev, g_rev = jax.value_and_grad(loss)(actions)
+  v_fwd, g_fwd = planner.value_and_forward_grad(loss)(actions)
+  np.testing.assert_allclose(v_fwd, v_rev, rtol=1e-6)
+  np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-3, atol=1e-7)
+  assert float(jnp.abs(g_rev).max()) > 0
 
 
 class TestBadInput:

@@ -7,6 +7,9 @@ import dataclasses
 from emdjax import _validate as v
 
 
+GRAD_MODES = ("reverse", "forward")
+
+
 @dataclasses.dataclass(frozen=True)
 class PlanConfig:
   """iRprop- search through EM^nD. Defaults: the paper's values."""
@@ -30,9 +33,16 @@ class PlanConfig:
   # Iterations per while-loop trip (the stop test runs once per trip). Results do not
   # depend on it; on a GPU larger values save the per-trip device->host round trip.
   check_every: int = 1
+  # How the action gradient is computed: "reverse" (one backward pass through E M^n
+  # [D]) or "forward" (forward-mode: the 6 n action tangents ride along the forward
+  # pass as extra GEMM rows, so no backward pass; same gradient up to rounding). Both
+  # give the same plans; forward does ~3n times the FLOPs of reverse in half the
+  # kernels, a trade for a launch-bound GPU (BUILD_NOTES.md, Appendix D).
+  grad_mode: str = "reverse"
 
   def __post_init__(self):
     v.one_of(self, "mode", ("latent", "voxel"))
+    v.one_of(self, "grad_mode", GRAD_MODES)
     for f in ("num_instances", "max_iterations", "patience", "check_every"):
       v.integer_at_least(self, f, 1)
     v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",

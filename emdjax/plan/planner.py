@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -114,11 +114,31 @@ class _Static(NamedTuple):
   patience: int
   check_every: int
   terms: tuple = ()  # the cost functions (static); their weights and data are traced
+  grad_mode: str = "reverse"
 
 
 def _static(config: PlanConfig, terms: tuple = ()) -> _Static:
   return _Static(config.mode, config.max_iterations, config.patience, config.check_every,
-                 terms)
+                 terms, config.grad_mode)
+
+
+def value_and_forward_grad(fun: Callable) -> Callable:
+  """``jax.value_and_grad(fun)`` by forward mode, for a scalar ``fun(x, *args)``.
+
+  One ``jax.jvp`` per element of ``x`` (its standard basis), vmapped: the primal
+  computation does not depend on the tangent, so it runs once, and every linear
+  operation runs on the stacked tangents as one batched operation. For the plan
+  search (``x`` = a plan of 6 n numbers) that turns the backward pass into 6 n extra
+  rows of the forward GEMMs.
+  """
+
+  def vg(x, *args):
+    basis = jnp.eye(x.size, dtype=x.dtype).reshape((x.size,) + x.shape)
+    push = lambda t: jax.jvp(lambda y: fun(y, *args), (x,), (t,))
+    value, tangents = jax.vmap(push, out_axes=(None, 0))(basis)
+    return value, tangents.reshape(x.shape).astype(x.dtype)
+
+  return vg
 
 
 def _cost_parts(costs, mode: str) -> tuple[tuple, tuple]:
@@ -194,8 +214,9 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
   def objective(actions, length):
     return _objective(model, params, task, cost_args, static.terms, actions, length)
 
-  value_and_grad = jax.vmap(jax.value_and_grad(objective),
-                            in_axes=(0, None if lengths is None else 0))
+  grad_fn = (value_and_forward_grad if static.grad_mode == "forward"
+             else jax.value_and_grad)
+  value_and_grad = jax.vmap(grad_fn(objective), in_axes=(0, None if lengths is None else 0))
 
   class Carry(NamedTuple):
     it: jax.Array
@@ -688,6 +709,10 @@ def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
     voxel mode:   per_iteration = I * (n * 4S + 2 D)
                   setup = E + n * 2S + D
 
+  With ``grad_mode="forward"`` the 6 n tangents ride along every forward operation
+  instead of one backward pass: per_iteration = I * (1 + 6 n) * n * 2S (latent) or
+  I * (1 + 6 n) * (n * 2S + D) (voxel).
+
   Elementwise work (tanh, discretization, losses, iRprop-) is left out (< 1%). C4,
   n = 3, I = 10: S = 8,440,832, so a latent-mode iteration is 1.013 GFLOP and 100
   iterations 101 GFLOP.
@@ -695,7 +720,8 @@ def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
   Args:
     model: a ``ModelConfig`` or a sequence of M's dense ``(fan_in, fan_out)``.
     n: plan length.
-    config: ``mode``, ``num_instances`` and ``max_iterations`` are used.
+    config: ``mode``, ``num_instances``, ``max_iterations`` and ``grad_mode`` are
+      used.
     encoder_flops, decoder_flops: forward FLOPs of E and D for one state; computed
       by ``conv_flops`` when ``model`` is a ``ModelConfig`` and not given.
 
@@ -719,11 +745,13 @@ def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
     decoder_flops = 0
   s = sum(a * b for a, b in sizes)
   i = config.num_instances
+  rows = 1 + 6 * n  # forward mode: the primal and one tangent per plan number
   if config.mode == "latent":
-    per_it = i * n * 4 * s
+    per_it = (i * rows * n * 2 * s if config.grad_mode == "forward" else i * n * 4 * s)
     setup = 2 * encoder_flops + n * 2 * s + decoder_flops
   else:
-    per_it = i * (n * 4 * s + 2 * decoder_flops)
+    per_it = (i * rows * (n * 2 * s + decoder_flops) if config.grad_mode == "forward"
+              else i * (n * 4 * s + 2 * decoder_flops))
     setup = encoder_flops + n * 2 * s + decoder_flops
   return PlanFlops(per_iteration=per_it, setup=setup,
                    max_total=setup + config.max_iterations * per_it)
