@@ -47,6 +47,9 @@ _NJMAX = flags.DEFINE_integer("njmax", None, "mjx constraint rows per world")
 _GRAPH_MIN = flags.DEFINE_integer("xla_gpu_graph_min_graph_size", None,
                                   "XLA GPU compiler option (the MJX warp benchmark uses 1)")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the random manipulations")
+_SLOTS = flags.DEFINE_integer(
+    "slots", None, "sim, mjx: simulator slots (batch_size; refilled as manipulations "
+    "finish); default: one per world")
 _GRAPH_MODE = flags.DEFINE_list(
     "graph_mode", ["default"], "sim, mjx: CUDA graph modes to time, 'default' (MJX's "
     "choice) or names of emdjax.sim.backends.GRAPH_MODES")
@@ -112,7 +115,8 @@ def sim_task() -> list[dict]:
         options["compiler_options"] = {
             "xla_gpu_graph_min_graph_size": _GRAPH_MIN.value}
     t0 = time.perf_counter()
-    sim = backends.make_simulator(config, _BACKEND.value, batch_size=worlds, **options)
+    slots = _SLOTS.value if _BACKEND.value == "mjx" and _SLOTS.value else worlds
+    sim = backends.make_simulator(config, _BACKEND.value, batch_size=slots, **options)
     x, a = _workload(config, worlds, _STEPS.value, _SEED.value)
     res = sim.simulate(x, a)
     first = time.perf_counter() - t0
@@ -124,10 +128,12 @@ def sim_task() -> list[dict]:
       overflow |= bool(res.overflow.any())
     wall = float(np.median(times)) if times else first
     steps = int(res.world_steps.sum())
+    # Slot-steps if every slot ran until the longest manipulation (slots == worlds).
     padded = int(res.world_steps.max()) * worlds
     row = {
         "backend": _BACKEND.value, "grid": grid, "vertices": config.num_vertices,
-        "worlds": worlds, "graph_mode": mode or "default", "timestep": config.timestep,
+        "worlds": worlds, "slots": slots, "graph_mode": mode or "default",
+        "timestep": config.timestep,
         "solver_iterations": config.solver_iterations, "ls_iterations": config.ls_iterations,
         "steps_per_world": int(res.world_steps.max()), "world_steps": steps,
         "wall_s": wall, "world_steps_per_s": steps / wall,

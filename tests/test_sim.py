@@ -172,6 +172,30 @@ def test_mjx_warp_cpu_matches_cpu():
 
 
 @pytest.mark.slow
+def test_mjx_refilled_slots_match_one_batch():
+  # 5 manipulations of different lengths (one grasps nothing) through 2 slots: each
+  # slot takes the next manipulation when its own is done; results, in input order,
+  # match one batch holding all of them, and the program is compiled once.
+  pytest.importorskip("warp")
+  cfg = SimConfig(grid=7, settle_frames=2, rest_speed=10.0)
+  flat = cloth.flat_vertices(cfg)
+  acts = np.array([[-0.7, -0.7, -0.7, -0.7, 0.05, 0.0], [0.7, 0.7, 0.7, 0.7, -0.3, -0.1],
+                   [5.0, 5.0, 5.0, 5.0, 0.1, 0.1], [-0.7, 0.7, -0.7, 0.7, 0.15, -0.15],
+                   [0.7, -0.7, -0.7, -0.7, 0.0, 0.2]])
+  x = np.stack([flat] * 5)
+  one = backends.make_simulator(cfg, "mjx", batch_size=5).simulate(x, acts)
+  two = backends.make_simulator(cfg, "mjx", batch_size=2)
+  got = two.simulate(x, acts)
+  np.testing.assert_array_equal(got.grasped, [True, True, False, True, True])
+  np.testing.assert_array_equal(got.world_steps, one.world_steps)
+  assert len(set(got.world_steps[got.grasped].tolist())) == 4  # all lengths differ
+  np.testing.assert_allclose(got.vertices, one.vertices, atol=1e-4)
+  np.testing.assert_array_equal(got.vertices[2], x[2])  # grasps nothing: unchanged
+  assert not got.overflow.any()
+  assert two._advance._cache_size() == 1  # pylint: disable=protected-access
+
+
+@pytest.mark.slow
 def test_mjx_overflow_is_flagged():
   pytest.importorskip("warp")
   cfg = SimConfig(grid=7, settle_frames=1, rest_speed=10.0)
@@ -212,15 +236,16 @@ def _oom_once_simulator(monkeypatch, cfg, batch_size, fail_at_or_above):
   sim = backends.make_simulator(cfg, "mjx", batch_size=batch_size)
   calls = []
 
-  def fake_run(schedule, steps):
-    del steps
-    n = schedule[0].shape[0]
+  def fake_run(plan, worlds):
+    n = sim.batch_size
     calls.append(n)
     if n >= fail_at_or_above:
       raise RuntimeError("Graph creation error: Warp CUDA error 2: out of memory (in "
                          "function wp_cuda_graph_create_exec)")
-    qpos = np.asarray(schedule[0], np.float64)
-    return qpos, qpos * 0, np.zeros(n, np.int32), np.zeros(3, np.int64)
+    # Each batch of n slots runs; the fake records one call per ceil(len / n) batches.
+    calls.extend([n] * (-(-len(worlds) // n) - 1))
+    qpos = (plan.vertices[worlds] - sim.rest).reshape(len(worlds), -1)
+    return qpos, qpos * 0, np.zeros(len(worlds), np.int64), np.zeros(3, np.int64)
 
   monkeypatch.setattr(sim, "_run", fake_run)
   return sim, calls
@@ -230,11 +255,12 @@ def test_mjx_out_of_memory_halves_the_batch(monkeypatch):
   cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
   flat = cloth.flat_vertices(cfg)
   x = np.stack([flat + [0.01 * k, 0, 0] for k in range(5)])
-  acts = np.array([[9.0, 9.0, 9.0, 9.0, 0.1, 0.0]] * 5)  # off the cloth: grasps nothing
+  acts = np.array([[x[k, 0, 0], x[k, 0, 1]] * 2 + [0.1, 0.0] for k in range(5)])  # corners
   sim, calls = _oom_once_simulator(monkeypatch, cfg, batch_size=8, fail_at_or_above=4)
   with pytest.warns(RuntimeWarning, match=r"batch of 8 worlds ran out of device memory"):
     res = sim.simulate(x, acts)
-  # 8 fails, 4 fails, then batches of 2: [2, 2, 1 padded to 2].
+  assert res.grasped.all()
+  # 8 fails, 4 fails, then 2 slots for the 5 worlds.
   assert calls == [8, 4, 2, 2, 2]
   assert sim.batch_size == 2 and sim.shrinks == 2
   np.testing.assert_allclose(res.vertices, x, atol=1e-6)  # every world, in input order
@@ -244,7 +270,7 @@ def test_mjx_out_of_memory_halves_the_batch(monkeypatch):
 def test_mjx_out_of_memory_gives_up_after_max_shrink(monkeypatch):
   cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
   flat = cloth.flat_vertices(cfg)
-  acts = np.array([[9.0, 9.0, 9.0, 9.0, 0.1, 0.0]])
+  acts = np.array([[*flat[0, :2], *flat[0, :2], 0.1, 0.0]])  # grasps a corner
   sim, calls = _oom_once_simulator(monkeypatch, cfg, batch_size=8, fail_at_or_above=1)
   sim.max_shrink = 1
   with pytest.warns(RuntimeWarning, match="ran out of device memory"):

@@ -191,10 +191,16 @@ _CONTACT_BITS = (1 << 2) | (1 << 3) | (1 << 4)  # broadphase, narrowphase, CCD
 class MjxSimulator:
   """MJX ``impl="warp"``: ``batch_size`` worlds per compiled call.
 
-  One program is compiled per simulator (the step index is traced, so manipulations
-  of any length reuse it); ``simulate`` runs ``chunk_steps`` physics steps per call
-  of it until the longest manipulation of the batch is done, so a batch of
-  manipulations of similar duration (``generate`` groups them) wastes little.
+  One program is compiled per simulator (each slot's step index is traced, so
+  manipulations of any length reuse it). ``simulate`` takes any number of worlds and
+  runs them through ``batch_size`` slots, ``chunk_steps`` physics steps per call; after
+  each call the slots whose manipulation is done hand back their state and take the
+  next manipulation (longest first), so slots do not idle while a batch's longest
+  manipulation finishes. (With the generator's random displacements, fixed batches
+  sorted by duration kept 76 % of the slot-steps busy for a round of 1,450 worlds in
+  batches of 512, random batches 61 %, the H100 benchmark's measured ratio; refilled
+  slots idle only in the last few chunks.) A refilled slot starts from fresh Data,
+  so its result does not depend on the world that ran there before.
   The ``mjx.Model`` is an argument of the jitted function, never a closure constant
   (closing over it baked gigabytes of constants into the program).
 
@@ -236,6 +242,7 @@ class MjxSimulator:
   """
 
   backend = "mjx"
+  refills = True  # simulate() keeps batch_size slots busy over any number of worlds
 
   def __init__(self, config: SimConfig, batch_size: int | None = None,
                naconmax_per_world: int | None = None, njmax: int | None = None,
@@ -303,10 +310,12 @@ class MjxSimulator:
     self._init = jax.jit(jax.vmap(init, in_axes=(0, None, None)), static_argnums=(1, 2),
                          **opts)
     self._advance = jax.jit(self._advance_impl, donate_argnums=(1,), **opts)
+    self._reset = jax.jit(self._reset_impl, donate_argnums=(0,), **opts)
     self.compiled = False
 
-  def _advance_impl(self, mjx_model, carry, k0, schedule):
-    """``chunk_steps`` steps of every world; frozen once ``k >= total``."""
+  def _advance_impl(self, mjx_model, carry, schedule):
+    """``chunk_steps`` steps of every world slot; a slot is frozen once its own step
+    count ``k`` reaches its ``total``."""
     import jax  # pylint: disable=g-import-not-at-top
     import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
     from mujoco import mjx  # pylint: disable=g-import-not-at-top
@@ -315,9 +324,8 @@ class MjxSimulator:
     v = self.config.num_vertices
     step = jax.vmap(mjx.step, in_axes=(None, 0))
 
-    def body(carry, j):
-      d, overflow, peak = carry
-      k = k0 + j
+    def body(carry, _):
+      d, overflow, peak, k = carry
       offset, vel = manip.pin_targets(k.astype(start.dtype), disp, self.config, xp=jnp)
       moving = pinned & (k < move)[:, None]
       qpos = jnp.where(moving, start + jnp.tile(offset, (1, v)), d.qpos)
@@ -332,57 +340,64 @@ class MjxSimulator:
       impl = new._impl  # pylint: disable=protected-access
       demand = jnp.stack([jnp.max(impl.ncollision), jnp.max(impl.nacon),
                           jnp.max(jnp.where(active[:, 0], impl.nefc, 0))]).astype(jnp.int32)
-      return (new, overflow, jnp.maximum(peak, demand)), None
+      return (new, overflow, jnp.maximum(peak, demand), k + active[:, 0]), None
 
-    carry, _ = jax.lax.scan(body, carry, jnp.arange(self.chunk_steps))
+    carry, _ = jax.lax.scan(body, carry, None, length=self.chunk_steps)
     return carry
 
-  def simulate(self, vertices, actions) -> SimResult:
-    """See ``Simulator.simulate``; more than ``batch_size`` worlds run as several
-    consecutive batches."""
+  @staticmethod
+  def _reset_impl(carry, fresh, mask, start):
+    """Slots ``mask`` start over: fresh Data (per-world fields only; the contact pool
+    is rebuilt every step), ``qpos = start``, zero velocity, overflow and step count."""
     import jax  # pylint: disable=g-import-not-at-top
     import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
 
+    d, overflow, peak, k = carry
+    n = mask.shape[0]
+
+    def pick(cur, new):
+      if cur.ndim == 0 or cur.shape[0] != n:
+        return cur
+      return jnp.where(mask.reshape((n,) + (1,) * (cur.ndim - 1)), new, cur)
+
+    d = jax.tree.map(pick, d, fresh)
+    d = d.replace(qpos=jnp.where(mask[:, None], start, d.qpos),
+                  qvel=jnp.where(mask[:, None], 0.0, d.qvel))
+    return d, jnp.where(mask, 0, overflow), peak, jnp.where(mask, 0, k)
+
+  def simulate(self, vertices, actions) -> SimResult:
+    """See ``Simulator.simulate``. Any number of worlds: ``batch_size`` slots run at
+    once and a slot whose manipulation is done takes the next one at the end of the
+    chunk it finished in (longest manipulations first), so a call of many worlds of
+    mixed durations keeps every slot busy until the last few."""
     c = self.config
     plan = _plan(c, vertices, actions)
     b, v = plan.pinned.shape
-    n = self.batch_size
-    if b > n:
-      # More worlds than one compiled batch: consecutive batches, results in order.
-      parts = [self.simulate(vertices[i:i + n], actions[i:i + n]) for i in range(0, b, n)]
-      return SimResult(*(np.concatenate(f) for f in zip(*parts)))
-    pad = n - b
-    start = np.zeros((n, v, 3))
-    start[:b] = plan.vertices - self.rest
-    pinned = np.zeros((n, v), bool)
-    pinned[:b] = plan.pinned
-    disp = np.zeros((n, 2))
-    disp[:b] = plan.actions[:, 4:6]
-    move = np.concatenate([plan.move_steps, np.zeros(pad, np.int64)])
-    total = np.concatenate([plan.total_steps, np.zeros(pad, np.int64)])
-    f = jnp.float32
-    schedule = (jnp.asarray(start.reshape(n, -1), f),
-                jnp.asarray(np.repeat(pinned, 3, axis=1)),
-                jnp.asarray(disp, f), jnp.asarray(move, jnp.int32),
-                jnp.asarray(total, jnp.int32))
-    schedule = jax.device_put(schedule, self.device)
+    todo = np.nonzero(plan.total_steps > 0)[0]  # a world that grasps nothing never runs
+    todo = todo[np.argsort(-plan.total_steps[todo], kind="stable")]
+    qpos = np.zeros((b, 3 * v))
+    qvel = np.zeros((b, 3 * v))
+    bits = np.zeros(b, np.int64)
+    worlds = todo
     for attempt in range(self.max_regrow + 1):
+      if worlds.size == 0:
+        break
       try:
-        qpos, qvel, bits, peak = self._run(schedule, int(total.max(initial=0)))
+        qp, qv, bt, peak = self._run(plan, worlds)
       except Exception as e:  # pylint: disable=broad-except
-        if not (self.shrink_on_oom and n > 1 and self.shrinks < self.max_shrink
+        if not (self.shrink_on_oom and self.batch_size > 1 and self.shrinks < self.max_shrink
                 and is_out_of_memory(e)):
           raise
-        del schedule
         self._shrink(e)
         return self.simulate(vertices, actions)
-      bits = bits[:b]
-      overflow = bits != 0
-      if not overflow.any() or not self.grow_on_overflow or attempt == self.max_regrow:
+      qpos[worlds], qvel[worlds], bits[worlds] = qp, qv, bt
+      worlds = worlds[bt != 0]  # only the worlds that overflowed run again
+      if worlds.size == 0 or not self.grow_on_overflow or attempt == self.max_regrow:
         break
-      self._grow(bits, peak)
-    qpos = qpos[:b].reshape(b, v, 3)
-    qvel = qvel[:b].reshape(b, v, 3)
+      self._grow(bits[worlds], peak)
+    overflow = bits != 0
+    qpos = qpos.reshape(b, v, 3)
+    qvel = qvel.reshape(b, v, 3)
     if overflow.any() and self.raise_on_overflow:
       raise RuntimeError(
           f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits))}) in "
@@ -392,31 +407,70 @@ class MjxSimulator:
     steps = plan.total_steps.copy()
     return _checks(c, plan, qpos + self.rest, speeds, np.zeros(b, bool), overflow, steps)
 
-
-  def _run(self, schedule, steps: int):
-    """One batch from its start state; returns qpos, qvel, overflow bits, peaks."""
+  def _run(self, plan: _Plan, worlds: np.ndarray):
+    """Rolls ``worlds`` (indices into ``plan``) through ``batch_size`` slots, refilled
+    as they finish; returns their qpos, qvel [len(worlds), 3 V] float64, overflow bits
+    [len(worlds)] and the peak buffer demand [3]."""
     import jax  # pylint: disable=g-import-not-at-top
     import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
 
-    n = self.batch_size
-    d = self._init(schedule[0], self.naconmax_per_world * n, self.njmax)
-    carry = jax.device_put((d, jnp.zeros(n, jnp.int32), jnp.zeros(3, jnp.int32)),
-                           self.device)
-    for k0 in range(0, steps, self.chunk_steps):
-      k0 = jax.device_put(np.int32(k0), self.device)
-      carry = self._advance(self.mjx_model, carry, k0, schedule)
+    n, v = self.batch_size, self.config.num_vertices
+    rows = {w: i for i, w in enumerate(worlds.tolist())}
+    out_q = np.zeros((len(worlds), 3 * v))
+    out_v = np.zeros((len(worlds), 3 * v))
+    out_b = np.zeros(len(worlds), np.int64)
+    queue = list(worlds.tolist())[::-1]  # pop() takes the next (longest) world
+    slot = np.full(n, -1)
+    start = np.zeros((n, 3 * v), np.float32)
+    pinned = np.zeros((n, 3 * v), bool)
+    disp = np.zeros((n, 2), np.float32)
+    move = np.zeros(n, np.int32)
+    total = np.zeros(n, np.int32)
+
+    def load(slots):
+      for s in slots:
+        w = queue.pop() if queue else -1
+        slot[s] = w
+        if w < 0:  # nothing left: a flat cloth at rest that never steps
+          start[s], pinned[s], disp[s], move[s], total[s] = 0.0, False, 0.0, 0, 0
+        else:
+          start[s] = (plan.vertices[w] - self.rest).reshape(-1)
+          pinned[s] = np.repeat(plan.pinned[w], 3)
+          disp[s], move[s], total[s] = plan.actions[w, 4:6], plan.move_steps[w], plan.total_steps[w]
+
+    def schedule():
+      return jax.device_put((jnp.asarray(start), jnp.asarray(pinned), jnp.asarray(disp),
+                             jnp.asarray(move), jnp.asarray(total)), self.device)
+
+    load(range(n))
+    sched = schedule()
+    fresh = self._init(jnp.zeros((n, 3 * v), jnp.float32), self.naconmax_per_world * n,
+                       self.njmax)
+    carry = jax.device_put((self._init(sched[0], self.naconmax_per_world * n, self.njmax),
+                            jnp.zeros(n, jnp.int32), jnp.zeros(3, jnp.int32),
+                            jnp.zeros(n, jnp.int32)), self.device)
+    while (slot >= 0).any():
+      carry = self._advance(self.mjx_model, carry, sched)
       self.compiled = True
-    # Fetch only what is needed: the whole Data holds large constraint buffers.
-    qpos, qvel, bits, peak = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1],
-                                             carry[2]))
-    del carry
+      k = np.asarray(jax.device_get(carry[3]))
+      done = (slot >= 0) & (k >= total)
+      if not done.any():
+        continue
+      # Fetch only what is needed: the whole Data holds large constraint buffers.
+      qp, qv, bt = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1]))
+      for s in np.nonzero(done)[0]:
+        r = rows[int(slot[s])]
+        out_q[r], out_v[r], out_b[r] = qp[s], qv[s], bt[s]
+      load(np.nonzero(done)[0])
+      sched = schedule()
+      carry = self._reset(carry, fresh, jnp.asarray(done), sched[0])
+    peak = np.asarray(jax.device_get(carry[2]), np.int64)
+    del carry, fresh
     clear_graph_cache()
-    peak = np.asarray(peak, np.int64)
     self.peak_usage = {
         "ncollision": int(peak[0]), "nacon": int(peak[1]), "nefc": int(peak[2]),
         "naconmax": self.naconmax_per_world * n, "njmax": self.njmax}
-    return (np.asarray(qpos, np.float64), np.asarray(qvel, np.float64),
-            np.asarray(bits), peak)
+    return out_q, out_v, out_b, peak
 
   def _shrink(self, error: Exception) -> None:
     """Halves ``batch_size`` after an out-of-memory ``error`` (see the class doc)."""

@@ -121,8 +121,14 @@ def simulate_grouped(simulator: backends.Simulator, vertices: np.ndarray,
   """``simulator.simulate`` over any number of worlds, batched by duration.
 
   Worlds are sorted by their manipulation's length in frames (stable), cut into
-  batches of ``batch_size``, and the results put back in input order.
+  batches of ``batch_size``, and the results put back in input order. A simulator
+  that refills its own slots (``refills``: MJX) gets all worlds in one call.
   """
+  if getattr(simulator, "refills", False):
+    # The simulator fills its own slots (longest first) and keeps them busy.
+    res = simulator.simulate(vertices, actions)
+    _record_peaks(simulator)
+    return res
   n = len(actions)
   frames = manip.num_frames(np.linalg.norm(actions[:, 4:6], axis=1), simulator.config)
   order = np.argsort(frames, kind="stable")

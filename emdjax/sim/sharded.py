@@ -65,6 +65,8 @@ class ShardedSimulator:
     self.backend = simulators[0].backend
     sizes = [getattr(s, "batch_size", None) for s in simulators]
     self.batch_size = None if None in sizes else int(sum(sizes))
+    # Parts that refill their own slots (MJX) take any number of worlds per call.
+    self.refills = all(getattr(sim, "refills", False) for sim in simulators)
     self._pool = concurrent.futures.ThreadPoolExecutor(
         max_workers=len(simulators), thread_name_prefix="sim-shard")
 
@@ -83,9 +85,9 @@ class ShardedSimulator:
     differ by at most one, the first ones larger).
 
     Raises:
-      ValueError: ``num_worlds`` exceeds ``batch_size``.
+      ValueError: ``num_worlds`` exceeds ``batch_size`` (unless the parts refill).
     """
-    if self.batch_size is not None and num_worlds > self.batch_size:
+    if not self.refills and self.batch_size is not None and num_worlds > self.batch_size:
       raise ValueError(f"got {num_worlds} worlds, more than this simulator's batch_size "
                        f"{self.batch_size}")
     base, extra = divmod(num_worlds, len(self.simulators))
