@@ -163,6 +163,8 @@ _PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patien
                                  "the configuration's; = max iterations times a full search)")
 _GRAD_MODE = flags.DEFINE_list("grad_mode", ["reverse", "forward"], "plan: action-gradient "
                                 "modes to time (PlanConfig.grad_mode)")
+_SEEDS = flags.DEFINE_list("seeds", ["1"], "train: seeds trained side by side on the "
+                            "first device (emdjax.train.multi; 1 = trainer.train's step)")
 _CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts: "
                                 "ModelConfig.conv_impl values to time")
 _PAPER_STEPS = 1_250_000
@@ -214,21 +216,35 @@ def train_task() -> list[dict]:
     key = jax.random.key(_SEED.value)
     first_s, times_s = _timed(lambda r: sample(jax.random.fold_in(key, r), split, vc, ac),
                               max(_REPEATS.value, 20))
-    for k, impl in itertools.product(map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value):
+    for k, impl, seeds in itertools.product(map(int, _STEPS_PER_CALL.value),
+                                            _CONV_IMPL.value, map(int, _SEEDS.value)):
       mc = dataclasses.replace(e.model, conv_impl=impl)
-      run = trainer.make_train_steps(mc, e.train,
-                                     lambda d, kk: augment.sample_batch(kk, d, vc, ac), k)
-      state = [trainer.init_state(mc, e.train)]
+      sample_fn = lambda d, kk: augment.sample_batch(kk, d, vc, ac)
+      if seeds == 1:
+        run = trainer.make_train_steps(mc, e.train, sample_fn, k)
+        state = [trainer.init_state(mc, e.train)]
 
-      def call(_):
-        state[0], losses = run(state[0], split)
-        return losses
+        def call(_, run=run, state=state):
+          state[0], losses = run(state[0], split)
+          return losses
+      else:  # S seeds side by side (vmap), as emdjax.train.multi.train_seeds runs them
+        from emdjax import parallel, rng  # pylint: disable=g-import-not-at-top
+        from emdjax.train import multi  # pylint: disable=g-import-not-at-top
+        mesh = parallel.make_mesh(jax.devices()[:1])
+        run = multi.make_multi_train_steps(mc, e.train, sample_fn, k, mesh)
+        one = trainer.init_state(mc, e.train)
+        state = [jax.tree.map(lambda x: jax.numpy.stack([x] * seeds), one)]
+        keys = jax.numpy.stack([rng.stream(i, "augment") for i in range(seeds)])
+
+        def call(_, run=run, state=state, keys=keys):
+          state[0], losses = run(state[0], keys, split)
+          return losses
 
       first, times = _timed(call, _REPEATS.value)
       per_step = float(np.median(times)) / k
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
-             "steps_per_call": k, "conv_impl": impl, "first_call_s": first,
-             "steps_per_s": 1.0 / per_step,
+             "steps_per_call": k, "conv_impl": impl, "seeds": seeds, "first_call_s": first,
+             "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": _PAPER_STEPS * per_step / 60,
              "sample_batch_ms": 1e3 * float(np.median(times_s)),
              "device": jax.devices()[0].device_kind, **_peak_memory()}

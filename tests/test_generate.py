@@ -217,3 +217,30 @@ def test_clean_run_reports_no_rejection_reasons(reference):
   assert meta["generation"]["rejected_at_step"] == [0] * GEN.length
   assert set(meta["generation"]["rejected_reasons"]) == set(backends.DIVERGENCE_REASONS)
   assert not any(meta["generation"]["rejected_reasons"].values())
+
+
+@pytest.mark.slow
+def test_mjx_generation_with_refilled_slots(tmp_path, monkeypatch):
+  # The GPU path on Warp's CPU device: 4 sequences of a 5 x 5 cloth through 3 slots,
+  # so every round refills slots; the dataset is complete, finite, and the simulator
+  # got each round's worlds in one call.
+  pytest.importorskip("warp")
+  sim = SimConfig(grid=5, settle_frames=2, rest_speed=10.0)
+  gen = GenerateConfig(num_train=2, num_test=1, num_val=1, chunk_size=2,
+                       max_displacement=0.1)
+  calls = []
+  real = backends.MjxSimulator.simulate
+
+  def spy(self, vertices, actions):
+    calls.append((len(actions), self.batch_size))
+    return real(self, vertices, actions)
+
+  monkeypatch.setattr(backends.MjxSimulator, "simulate", spy)
+  path = str(tmp_path / "mjx")
+  summary = generate.generate(path, sim, gen, backend="mjx", batch_size=3, progress=False)
+  assert summary["sequences"] == 4
+  assert json.load(open(os.path.join(path, "meta.json")))["complete"] is True
+  train = dataset.load(path, "train")
+  assert train.vertices.shape == (2, 4, 25, 3) and np.isfinite(train.vertices).all()
+  # One call per round of 4 worlds (plus redraws), each more worlds than the 3 slots.
+  assert calls and calls[0] == (4, 3)
