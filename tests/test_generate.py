@@ -121,7 +121,7 @@ def test_diverging_config_is_rejected_and_counted(tmp_path):
   # Nothing is ever at rest: every draw is rejected until max_attempts.
   sim = dataclasses.replace(SIM, rest_speed=1e-9)
   gen = dataclasses.replace(GEN, num_train=1, num_test=0, num_val=0, max_attempts=2)
-  with pytest.raises(RuntimeError, match="diverged 2 times"):
+  with pytest.raises(RuntimeError, match=r"diverged 2 times.*by reason: \{.not_at_rest.: [1-9]"):
     generate.generate(str(tmp_path / "d"), sim, gen, progress=False)
 
 

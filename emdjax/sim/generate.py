@@ -341,9 +341,12 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, r
       rejected[k] += 1
       attempts[row] += 1
       if attempts[row] >= g.max_attempts:
+        seen = {name: n for name, n in rejections["reasons"].items() if n}
         raise RuntimeError(
             f"sequence {i} of chunk {chunks[k]} diverged {g.max_attempts} times; the "
-            f"SimConfig is unstable (try a smaller timestep or more solver iterations)")
+            f"SimConfig is unstable (try a smaller timestep or more solver iterations; "
+            f"for 'not_at_rest', more settle_frames or a larger rest_speed). Rejections "
+            f"so far by reason: {seen}")
       redraw = _Draws(rng.numpy_rng(g.seed, "data", chunks[k], int(i), int(attempts[row])), 1, g)
       draws[k].replace_row(i, redraw)
     pending = failed
