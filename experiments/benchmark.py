@@ -233,11 +233,16 @@ def train_task() -> list[dict]:
         mesh = parallel.make_mesh(jax.devices()[:1])
         run = multi.make_multi_train_steps(mc, e.train, sample_fn, k, mesh)
         one = trainer.init_state(mc, e.train)
-        state = [jax.tree.map(lambda x: jax.numpy.stack([x] * seeds), one)]
-        keys = jax.numpy.stack([rng.stream(i, "augment") for i in range(seeds)])
+        # Placed as train_seeds places them: inputs with the shardings the outputs
+        # get, or the second call compiles again (measured: a 5x slower "step").
+        stacked, keys = parallel.shard_leading(
+            (jax.tree.map(lambda x: jax.numpy.stack([x] * seeds), one),
+             jax.numpy.stack([rng.stream(i, "augment") for i in range(seeds)])), mesh)
+        state = [stacked]
+        data = jax.device_put(split, parallel.replicated(mesh))
 
-        def call(_, run=run, state=state, keys=keys):
-          state[0], losses = run(state[0], keys, split)
+        def call(_, run=run, state=state, keys=keys, data=data):
+          state[0], losses = run(state[0], keys, data)
           return losses
 
       first, times = _timed(call, _REPEATS.value)
