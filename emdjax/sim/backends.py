@@ -189,7 +189,7 @@ _CONTACT_BITS = (1 << 2) | (1 << 3) | (1 << 4)  # broadphase, narrowphase, CCD
 
 
 class MjxSimulator:
-  """MJX ``impl="warp"``: ``batch_size`` worlds per compiled call.
+  """MJX ``impl="warp"``: ``batch_size`` world slots stepped by one compiled program.
 
   One program is compiled per simulator (each slot's step index is traced, so
   manipulations of any length reuse it). ``simulate`` takes any number of worlds and
@@ -234,11 +234,11 @@ class MjxSimulator:
   its own scratch memory. The first full-size H100 dataset run (725 worlds, buffers
   grown to 5,590 contacts per world) died in ``wp_cuda_graph_create_exec`` with
   "out of memory" while 512 worlds with the same buffers had run with a 1.3 GB
-  device peak. So every batch ends by dropping the captured graphs
-  (``warp.clear_jax_callable_graph_cache``: they are recaptured, in milliseconds,
-  by the next batch), and with ``shrink_on_oom`` (default on) a batch that fails
-  with an out-of-memory error is run again as two batches of half the size (a new
-  program for the new ``batch_size``, which stays), at most ``max_shrink`` times.
+  device peak. So every run through the slots ends by dropping the captured graphs
+  (``warp.clear_jax_callable_graph_cache``: the next run recaptures them), and with
+  ``shrink_on_oom`` (default on) a ``simulate`` call that fails with an out-of-memory
+  error starts over with half the slots (a new program for the new ``batch_size``,
+  which stays), at most ``max_shrink`` times.
   """
 
   backend = "mjx"
