@@ -282,6 +282,27 @@ def test_forward_grad_mode_gives_the_same_plans(mode):
     PlanConfig(grad_mode="backward")
 
 
+def test_forward_grad_mode_in_plan_batch_and_plan_auto():
+  fwd = dataclasses.replace(FAST, grad_mode="forward")
+  tasks = [_task(s, _true_actions(s, 2)) for s in range(2)]
+  starts, goals = np.stack([t[0] for t in tasks]), np.stack([t[1] for t in tasks])
+  keys = jax.random.split(jax.random.key(0), 2)
+  a = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST)
+  b = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, fwd)
+  np.testing.assert_allclose(b.plan, a.plan, atol=1e-4)
+  np.testing.assert_array_equal(b.iterations, a.iterations)
+  # plan_auto: the loss reads the latent after a traced length; unused steps get a
+  # zero forward-mode gradient too, so their actions never move.
+  start, goal = _task(6, _true_actions(6, 1))
+  cfg = dataclasses.replace(CFG, length_penalty=1e-4)
+  r = planner.plan_auto(MODEL, PARAMS, start, goal, 2, jax.random.key(6), cfg)
+  f = planner.plan_auto(MODEL, PARAMS, start, goal, 2, jax.random.key(6),
+                        dataclasses.replace(cfg, grad_mode="forward"))
+  assert int(f.length) == int(r.length) == 1
+  np.testing.assert_allclose(f.plan[:1], r.plan[:1], atol=1e-4)
+  np.testing.assert_allclose(f.length_losses, r.length_losses, rtol=1e-3, atol=1e-9)
+
+
 def test_forward_grad_mode_through_the_real_model():
   # A small real E M D (discretization on): the action gradient of the latent loss by
   # forward mode equals reverse mode.
