@@ -145,3 +145,25 @@ def test_train_choice_picks_the_fastest_whole_step(tmp_path):
   assert run(out) == "--conv_impl=gemm --scan_unroll=4"
   (tmp_path / "none.log").write_text("no rows yet\n")
   assert run(tmp_path / "none.log") == ""
+
+
+def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
+  # The benchmark's CPU-cheap settings: a 5 x 5 cloth for two steps' worth of drag, and
+  # C4 plans that stop after one stagnant iteration, in both gradient modes.
+  out = tmp_path / "sim.json"
+  _run("benchmark.py", "--task=sim", "--backend=cpu", "--grid=5", "--worlds=2",
+       "--steps=20", "--repeats=0", f"--out={out}")
+  rows = json.load(open(out))["rows"]
+  assert len(rows) == 1 and rows[0]["world_steps"] >= 2 * 20 and rows[0]["slots"] == 2
+  assert rows[0]["world_steps_per_s"] > 0 and rows[0]["graph_mode"] == "default"
+  out = tmp_path / "plan.json"
+  _run("benchmark.py", "--task=plan", "--plan_lengths=1", "--plan_batch=2", "--repeats=1",
+       "--plan_patience=1", "--grad_mode=reverse,forward", f"--out={out}")
+  rows = json.load(open(out))["rows"]
+  assert [(r["task"], r["grad_mode"]) for r in rows] == [
+      ("plan", "reverse"), ("plan_batch", "reverse"), ("plan", "forward"),
+      ("plan_batch", "forward")]
+  single = [r for r in rows if r["task"] == "plan"]
+  assert all(r["latency_ms"] > 0 and 1 <= r["iterations"] <= 100 for r in single)
+  # Forward mode counts (1 + 6 n) / 2 times the FLOPs of reverse mode per iteration.
+  assert single[1]["gflop_per_plan_max"] > 3 * single[0]["gflop_per_plan_max"]
