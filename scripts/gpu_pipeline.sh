@@ -44,7 +44,8 @@ fi
 
 log "generate: batch $BATCH"
 # GEN_POOL: chunks of 50 sequences simulated (and then written) together; the default
-# pools all of them (fewest batches), a smaller pool writes the dataset in parts.
+# pools all of them (each round one call through the refilled slots), a smaller pool
+# writes the dataset in parts.
 # A failed run is resumed once (the generator keeps the chunks it wrote and finishes
 # the same dataset), while at least half the time is left.
 for attempt in 1 2; do

@@ -219,11 +219,11 @@ class MjxSimulator:
 
   Growing buffers (``grow_on_overflow``, default on): every step records the peak
   demand of the pooled contact counters (``ncollision``, ``nacon``) and of the
-  per-world rows (``nefc``). A batch that overflowed is run again from its start
-  with the overflowing buffer grown by ``grow_factor`` (at least to that factor of
-  its peak; only XLA retraces, the Warp kernels are shape-generic and are not
-  rebuilt), at most ``max_regrow`` times. ``peak_usage`` holds the last batch's
-  peaks and capacities.
+  per-world rows (``nefc``). The worlds that overflowed are run again from their
+  start with the overflowing buffer grown by ``grow_factor`` (at least to that factor
+  of its peak; only XLA retraces, the Warp kernels are shape-generic and are not
+  rebuilt), at most ``max_regrow`` times. ``peak_usage`` holds the last run's peaks
+  and capacities.
 
   ``device``: the JAX device holding the model and every batch (default: the first);
   ``emdjax.sim.sharded`` builds one simulator per device.
@@ -373,12 +373,11 @@ class MjxSimulator:
     c = self.config
     plan = _plan(c, vertices, actions)
     b, v = plan.pinned.shape
-    todo = np.nonzero(plan.total_steps > 0)[0]  # a world that grasps nothing never runs
-    todo = todo[np.argsort(-plan.total_steps[todo], kind="stable")]
+    worlds = np.nonzero(plan.total_steps > 0)[0]  # a world that grasps nothing never runs
+    worlds = worlds[np.argsort(-plan.total_steps[worlds], kind="stable")]
     qpos = np.zeros((b, 3 * v))
     qvel = np.zeros((b, 3 * v))
     bits = np.zeros(b, np.int64)
-    worlds = todo
     for attempt in range(self.max_regrow + 1):
       if worlds.size == 0:
         break
@@ -415,12 +414,11 @@ class MjxSimulator:
     import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
 
     n, v = self.batch_size, self.config.num_vertices
-    rows = {w: i for i, w in enumerate(worlds.tolist())}
     out_q = np.zeros((len(worlds), 3 * v))
     out_v = np.zeros((len(worlds), 3 * v))
     out_b = np.zeros(len(worlds), np.int64)
-    queue = list(worlds.tolist())[::-1]  # pop() takes the next (longest) world
-    slot = np.full(n, -1)
+    queue = list(range(len(worlds)))[::-1]  # rows of ``worlds``; pop() takes the next
+    slot = np.full(n, -1)  # the row each slot runs, -1 for none
     start = np.zeros((n, 3 * v), np.float32)
     pinned = np.zeros((n, 3 * v), bool)
     disp = np.zeros((n, 2), np.float32)
@@ -429,11 +427,12 @@ class MjxSimulator:
 
     def load(slots):
       for s in slots:
-        w = queue.pop() if queue else -1
-        slot[s] = w
-        if w < 0:  # nothing left: a flat cloth at rest that never steps
+        r = queue.pop() if queue else -1
+        slot[s] = r
+        if r < 0:  # nothing left: a flat cloth at rest that never steps
           start[s], pinned[s], disp[s], move[s], total[s] = 0.0, False, 0.0, 0, 0
         else:
+          w = worlds[r]
           start[s] = (plan.vertices[w] - self.rest).reshape(-1)
           pinned[s] = np.repeat(plan.pinned[w], 3)
           disp[s], move[s], total[s] = plan.actions[w, 4:6], plan.move_steps[w], plan.total_steps[w]
@@ -458,10 +457,11 @@ class MjxSimulator:
         continue
       # Fetch only what is needed: the whole Data holds large constraint buffers.
       qp, qv, bt = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1]))
-      for s in np.nonzero(done)[0]:
-        r = rows[int(slot[s])]
-        out_q[r], out_v[r], out_b[r] = qp[s], qv[s], bt[s]
-      load(np.nonzero(done)[0])
+      finished = np.nonzero(done)[0]
+      out_q[slot[finished]] = qp[finished]
+      out_v[slot[finished]] = qv[finished]
+      out_b[slot[finished]] = bt[finished]
+      load(finished)
       sched = schedule()
       carry = self._reset(carry, fresh, jnp.asarray(done), sched[0])
     peak = np.asarray(jax.device_get(carry[2]), np.int64)
@@ -551,8 +551,9 @@ def make_simulator(config: SimConfig, backend: str = "cpu", batch_size: int | No
       ``"mjx"`` (MJX warp; options ``naconmax_per_world``, ``njmax``, ``chunk_steps``,
       ``raise_on_overflow``, ``compiler_options``, ``graph_mode``, ``shrink_on_oom``;
       see ``MjxSimulator``).
-    batch_size: worlds per call; required for ``"mjx"`` (one compiled program per
-      batch size; shorter inputs are padded with no-grasp worlds).
+    batch_size: worlds per call; required for ``"mjx"``, where it is the number of
+      slots of the one compiled program (any number of worlds runs through them,
+      refilled as manipulations finish; unused slots hold a resting flat cloth).
     **backend_options: passed to the backend.
 
   Returns:
