@@ -198,7 +198,7 @@ class MjxSimulator:
   next manipulation (longest first), so slots do not idle while a batch's longest
   manipulation finishes. (With the generator's random displacements, fixed batches
   sorted by duration kept 76 % of the slot-steps busy for a round of 1,450 worlds in
-  batches of 512, random batches 61 %, the H100 benchmark's measured ratio; refilled
+  batches of 512, random batches ~60 %, near the H100 benchmark's 64 %; refilled
   slots idle only in the last few chunks.) A refilled slot starts from fresh Data,
   so its result does not depend on the world that ran there before.
   The ``mjx.Model`` is an argument of the jitted function, never a closure constant
