@@ -3,7 +3,7 @@
 #   1. generate the default dataset (2,900 sequences) with the MJX warp backend, and
 #      pack a float16 copy of it in files of <= 15 MiB (to bring it home),
 #   2. train C4 until the deadline leaves only the evaluation time (clean stop:
-#      validated and checkpointed, resumable),
+#      validated and checkpointed, resumable); its best checkpoint goes to export/ckpt,
 #   3. Table 3 (prediction), Tables 4/5 (closed-loop planning executed in MJX, plan
 #      times), then, while time is left, the planner comparison and the region goal.
 # Usage (from the repo root, with mujoco/mjx/warp importable):
@@ -72,12 +72,21 @@ choice=$(cat "$WORK/train_choice" 2>/dev/null)
 [ -n "$choice" ] && log "training settings from the benchmark: $choice"
 budget=$(( $(left) - EVAL_RESERVE_S ))
 [ $budget -lt 60 ] && budget=60
-log "train C4 for ${budget}s"
-python3 experiments/train.py --config=C4 --data="$WORK/data" --workdir="$WORK/runs/C4" \
+log "train C4 for ${budget}s${TRAIN_XLA_FLAGS:+ (XLA_FLAGS=$TRAIN_XLA_FLAGS)}"
+# TRAIN_XLA_FLAGS: XLA flags for this stage only (e.g. command buffers a flag sweep found
+# faster); generation and evaluation keep the environment's.
+XLA_FLAGS="${TRAIN_XLA_FLAGS:-${XLA_FLAGS:-}}" \
+  python3 experiments/train.py --config=C4 --data="$WORK/data" --workdir="$WORK/runs/C4" \
    --eval_every=2500 --checkpoint_every=2500 --log_every=500 --time_limit_s="$budget" \
    --progress=false $choice ${TRAIN_FLAGS:-} > "$WORK/results/train.log" 2>&1
 log "train rc=$? $(tail -n 1 "$WORK/results/train.log")"
 cp "$WORK/runs/C4/metrics.jsonl" "$WORK/runs/C4/curves.png" "$WORK/results/" 2>/dev/null
+# The validation-best checkpoint, as is (float32 orbax, ~72 MB), in files of <= 15 MiB:
+#   cat ckpt/C4_best.tgz.* | tar xzf - -C runs/C4   (then load_run("runs/C4") works here)
+mkdir -p "$WORK/export/ckpt"
+tar czf - -C "$WORK/runs/C4" checkpoints/best metrics.jsonl 2>/dev/null |
+  split -b 15M - "$WORK/export/ckpt/C4_best.tgz."
+log "checkpoint exported: $(du -sh "$WORK/export/ckpt" | cut -f1)"
 
 log "evaluate prediction"
 python3 experiments/evaluate_prediction.py --data="$WORK/data" --runs="$WORK/runs/C4" \

@@ -285,10 +285,51 @@ def test_mjx_out_of_memory_gives_up_after_max_shrink(monkeypatch):
   assert sim2.batch_size == 4 and sim2.shrinks == 0
 
 
+def test_mjx_epa_horizon_bit_is_counted_not_rerun(monkeypatch):
+  """Bit 8 (EPA_HORIZON: one collision pair got no contact for a step) keeps the
+  world and grows nothing; a broadphase overflow (bit 2) reruns only its world with
+  grown contacts; a buffer this class does not size (bit 7, islands) flags its world
+  without a pointless rerun."""
+  pytest.importorskip("warp")
+  cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
+  flat = cloth.flat_vertices(cfg)
+  x = np.stack([flat + [0.01 * k, 0, 0] for k in range(3)])
+  acts = np.array([[x[k, 0, 0], x[k, 0, 1]] * 2 + [0.1, 0.0] for k in range(3)])
+  sim = backends.make_simulator(cfg, "mjx", batch_size=4, raise_on_overflow=False)
+  first_bits = {0: 1 << 8, 1: 1 << 2, 2: 0}
+  calls = []
+
+  def fake_run(plan, worlds):
+    calls.append(sorted(worlds.tolist()))
+    bits = np.array([first_bits[w] if len(calls) == 1 else 0 for w in worlds], np.int64)
+    qpos = (plan.vertices[worlds] - sim.rest).reshape(len(worlds), -1)
+    return qpos, qpos * 0, bits, np.array([5000, 10, 0], np.int64)
+
+  monkeypatch.setattr(sim, "_run", fake_run)
+  before = sim.naconmax_per_world
+  with pytest.warns(RuntimeWarning, match="rerunning the batch"):
+    res = sim.simulate(x, acts)
+  assert calls == [[0, 1, 2], [1]]  # only the broadphase overflow ran again
+  assert not res.overflow.any() and not res.diverged.any()
+  assert sim.naconmax_per_world > before
+  assert sim.epa_horizon_worlds == 1 and sim.peak_usage["epa_horizon_worlds"] == 1
+
+  first_bits = {0: 1 << 7, 1: 0, 2: (1 << 8) | (1 << 9)}
+  calls.clear()
+  grown = sim.naconmax_per_world
+  res = sim.simulate(x, acts)
+  assert calls == [[0, 1, 2]]  # nothing to grow for bit 7: no rerun
+  assert res.overflow.tolist() == [True, False, False] and res.diverged[0]
+  assert sim.naconmax_per_world == grown and sim.epa_horizon_worlds == 2
+
+
 def test_out_of_memory_errors_are_recognised():
   assert backends.is_out_of_memory(RuntimeError("Warp CUDA error 2: out of memory"))
   assert backends.is_out_of_memory(RuntimeError("RESOURCE_EXHAUSTED: Out of memory "
                                                 "while trying to allocate 4.0GiB"))
+  assert backends.is_out_of_memory(RuntimeError(
+      "UNKNOWN: FFI callback error: RuntimeError: Failed to allocate 4335206400 bytes on "
+      "device 'cuda:0' [executable_name='jit__advance_impl']"))
   assert not backends.is_out_of_memory(RuntimeError("MJX buffer overflow (bits 4)"))
   assert not backends.is_out_of_memory(ValueError("room for more"))
   backends.clear_graph_cache()  # no graphs captured: a no-op, never an error

@@ -181,9 +181,18 @@ class CpuSimulator:
     return _checks(c, plan, out, speeds, failed, np.zeros(b, bool), steps_done)
 
 
-# Overflow bits of MuJoCo Warp's Data.overflow that mean a result is corrupt (buffer
-# overflows); the solver's iteration-limit bits (1 << 9, 1 << 10) are not errors.
+# Overflow bits of MuJoCo Warp's Data.overflow (``OverflowType``) that the slots
+# record: bits 0-7 are buffer overflows and mean a result is corrupt; bit 8
+# (EPA_HORIZON) is not: EPA gives up on that one collision pair for that step and
+# returns no contact (``collision_gjk._epa`` -> ``epa_phase`` returns FLOAT_MAX and 0
+# contacts), and growing buffers cannot help, since the horizon is a constant of
+# MuJoCo Warp. The H100 dataset run of session 5 saw it in the first 512 worlds and
+# died growing the contact buffers for it. Such worlds are counted
+# (``epa_horizon_worlds``) and kept; the solver's iteration-limit bits (1 << 9,
+# 1 << 10) are not recorded at all.
 _BUFFER_OVERFLOW_BITS = (1 << 9) - 1
+_EPA_HORIZON_BIT = 1 << 8
+_CORRUPT_BITS = _BUFFER_OVERFLOW_BITS & ~_EPA_HORIZON_BIT
 _ROW_BITS = (1 << 0) | (1 << 1)  # nefc > njmax, njmax_nnz
 _CONTACT_BITS = (1 << 2) | (1 << 3) | (1 << 4)  # broadphase, narrowphase, CCD
 
@@ -285,6 +294,7 @@ class MjxSimulator:
     self.grow_factor = float(grow_factor)
     self.max_regrow = max_regrow
     self.peak_usage: dict[str, int] = {}
+    self.epa_horizon_worlds = 0  # worlds whose EPA horizon overflowed, over all calls
     self.model = cloth.build_model(config)
     # MuJoCo Warp refuses the flag (it never auto-resets a world anyway).
     self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
@@ -390,16 +400,19 @@ class MjxSimulator:
         self._shrink(e)
         return self.simulate(vertices, actions)
       qpos[worlds], qvel[worlds], bits[worlds] = qp, qv, bt
-      worlds = worlds[bt != 0]  # only the worlds that overflowed run again
-      if worlds.size == 0 or not self.grow_on_overflow or attempt == self.max_regrow:
+      worlds = worlds[(bt & _CORRUPT_BITS) != 0]  # only corrupt worlds run again
+      if (worlds.size == 0 or not self.grow_on_overflow or attempt == self.max_regrow
+          or not self._grow(bits[worlds], peak)):
         break
-      self._grow(bits[worlds], peak)
-    overflow = bits != 0
+    overflow = (bits & _CORRUPT_BITS) != 0
+    epa = int(np.count_nonzero(bits & _EPA_HORIZON_BIT))
+    self.epa_horizon_worlds += epa
+    self.peak_usage["epa_horizon_worlds"] = epa
     qpos = qpos.reshape(b, v, 3)
     qvel = qvel.reshape(b, v, 3)
     if overflow.any() and self.raise_on_overflow:
       raise RuntimeError(
-          f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits))}) in "
+          f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits & _CORRUPT_BITS))}) in "
           f"worlds {np.nonzero(overflow)[0][:10]}; peak demand {self.peak_usage}; raise "
           f"naconmax_per_world ({self.naconmax_per_world}) or njmax ({self.njmax})")
     speeds = np.linalg.norm(qvel, axis=-1).max(axis=1)
@@ -486,27 +499,34 @@ class MjxSimulator:
         f"{first}); running it as batches of {self.batch_size}", RuntimeWarning,
         stacklevel=3)
 
-  def _grow(self, bits: np.ndarray, peak: np.ndarray) -> None:
+  def _grow(self, bits: np.ndarray, peak: np.ndarray) -> bool:
     """Grows the buffers named by the overflow ``bits`` by ``grow_factor``.
 
     Contact overflows (broadphase, narrowphase, CCD, which follows ``naconmax``) grow
     the contacts per world, row overflows (``nefc``, ``njmax_nnz``) grow ``njmax``;
     each to at least ``grow_factor`` x its recorded peak demand. The flex collision
     path clamps its counters at the capacity, so the peak can understate the demand
-    and the growth is geometric.
+    and the growth is geometric. Other corrupting bits (height field, contact match
+    sensor, islands) name buffers this class does not size: nothing grows.
+
+    Returns:
+      whether a buffer grew (a rerun can help).
     """
     n, f = self.batch_size, self.grow_factor
-    seen = int(np.bitwise_or.reduce(bits))
+    seen = int(np.bitwise_or.reduce(bits & _CORRUPT_BITS))
     old = (self.naconmax_per_world, self.njmax)
-    if seen & (_CONTACT_BITS | ~(_CONTACT_BITS | _ROW_BITS)):
+    if seen & _CONTACT_BITS:
       need = int(np.ceil(f * max(peak[0], peak[1]) / n))
       self.naconmax_per_world = max(int(np.ceil(f * old[0])), need)
     if seen & _ROW_BITS:
       self.njmax = max(int(np.ceil(f * old[1])), int(np.ceil(f * peak[2])))
+    if not seen & (_CONTACT_BITS | _ROW_BITS):
+      return False
     warnings.warn(
         f"MJX buffers overflowed (bits {seen}, peak demand {self.peak_usage}); rerunning "
         f"the batch with naconmax_per_world {old[0]} -> {self.naconmax_per_world}, njmax "
         f"{old[1]} -> {self.njmax}", RuntimeWarning, stacklevel=3)
+    return True
 
 
 # CUDA graph capture modes of MJX warp (``warp.JaxCallableGraphMode`` names, lower
@@ -536,9 +556,13 @@ def clear_graph_cache() -> None:
 
 def is_out_of_memory(error: BaseException) -> bool:
   """Whether ``error`` (a Warp, CUDA or XLA error) says the device ran out of
-  memory (XLA: RESOURCE_EXHAUSTED; CUDA/Warp: "out of memory")."""
+  memory (XLA: RESOURCE_EXHAUSTED; CUDA/Warp: "out of memory", "failed to
+  allocate")."""
   text = f"{type(error).__name__}: {error}".lower()
-  return "out of memory" in text or "resource_exhausted" in text or "oom" in text.split()
+  # Warp's allocator raises "Failed to allocate N bytes on device" (its "out of
+  # memory" goes to stderr only; H100, session 5).
+  return ("out of memory" in text or "resource_exhausted" in text or
+          "failed to allocate" in text or "oom" in text.split())
 
 
 def make_simulator(config: SimConfig, backend: str = "cpu", batch_size: int | None = None,

@@ -276,6 +276,9 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
   if getattr(simulator, "max_peak_usage", None):
     # The largest per-batch demand of the MJX buffers: what to size them from next time.
     stats["generation"]["mjx_peak_usage"] = simulator.max_peak_usage
+  if hasattr(simulator, "epa_horizon_worlds"):
+    # Simulated worlds (kept or not) in which EPA dropped a contact (backends.py).
+    stats["generation"]["mjx_epa_horizon_worlds"] = int(simulator.epa_horizon_worlds)
   meta = writer.finalize(stats)
   summary.update(rejected=meta["rejected"], wall_s=wall, world_steps=world_steps,
                  world_steps_per_s=world_steps / max(wall, 1e-9),
