@@ -2,7 +2,8 @@
 # Waits up to WAIT_S seconds for scripts/gpu_pipeline.sh to finish (or a log line to
 # match UNTIL), prints its log, and copies what is ready to DEST (e.g. the device
 # tool's $OUT): results/ as one tarball, and the export groups named in EXPORT
-# ("dataset", "warp").
+# ("dataset", "warp", "ckpt"; "rawdata": the dataset directory as it is, finished or
+# not).
 #   WORK=/tmp/emdjax_gpu WAIT_S=500 EXPORT="dataset" DEST=$OUT scripts/gpu_wait.sh
 set -u
 # (Not GROUPS: bash owns that name and ignores a value passed in.)
@@ -20,6 +21,13 @@ cat "$WORK/pipeline.log" 2>/dev/null
 tail -n 3 "$WORK"/results/*.log 2>/dev/null | cut -c1-400
 if [ -n "$DEST" ]; then
   for g in $EXPORT; do
+    if [ "$g" = "rawdata" ]; then
+      # The dataset directory as it stands (a generation still running or cut off keeps
+      # its finished chunks, and the generator resumes from them), in files of 15 MiB.
+      [ -d "$WORK/data" ] && mkdir -p "$DEST/rawdata" &&
+        tar czf - -C "$WORK" data | split -b 15M - "$DEST/rawdata/data.tgz."
+      continue
+    fi
     [ -d "$WORK/export/$g" ] && mkdir -p "$DEST/$g" && cp "$WORK/export/$g"/* "$DEST/$g/"
   done
   mkdir -p "$DEST/results" && (cd "$WORK/results" && tar czf "$DEST/results/results.tgz" .)
