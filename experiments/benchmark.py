@@ -47,6 +47,12 @@ _NJMAX = flags.DEFINE_integer("njmax", None, "mjx constraint rows per world")
 _GRAPH_MIN = flags.DEFINE_integer("xla_gpu_graph_min_graph_size", None,
                                   "XLA GPU compiler option (the MJX warp benchmark uses 1)")
 _SEED = flags.DEFINE_integer("seed", 0, "seed of the random manipulations")
+_START_DATA = flags.DEFINE_string(
+    "start_data", None, "sim: start the manipulations from stored states of this dataset "
+    "(complete or not, e.g. a cut-off generation) instead of the flat cloth; grasp points "
+    "at random vertices of each state")
+_START_STATE = flags.DEFINE_integer("start_state", 1, "sim, with --start_data: which state "
+                                    "of the stored sequences (0 flat, 1-2 folded)")
 _SLOTS = flags.DEFINE_integer(
     "slots", None, "sim, mjx: simulator slots (batch_size; refilled as manipulations "
     "finish); default: one per world")
@@ -67,16 +73,36 @@ def _peak_memory() -> dict:
   return out
 
 
-def _workload(config: SimConfig, worlds: int, steps: int, seed: int):
-  """Start states and actions for one batch."""
+def _start_states(config: SimConfig, worlds: int, gen: np.random.Generator,
+                  start_data: str | None, start_state: int) -> np.ndarray:
+  """[worlds, V, 3] start states: the flat cloth, or stored states of ``start_data``."""
+  from emdjax.data import dataset  # pylint: disable=g-import-not-at-top
   from emdjax.sim import cloth  # pylint: disable=g-import-not-at-top
-  gen = np.random.default_rng(seed)
-  flat = cloth.flat_vertices(config)
   v = config.num_vertices
+  if start_data is None:
+    return np.broadcast_to(cloth.flat_vertices(config), (worlds, v, 3)).copy()
+  stored = dataset.finished_vertices(start_data)
+  if stored.shape[2] != v:
+    raise ValueError(f"--start_data {start_data!r} holds {stored.shape[2]} vertices per "
+                     f"state, the {config.grid} x {config.grid} cloth has {v}")
+  if not 0 <= start_state < stored.shape[1]:
+    raise ValueError(f"--start_state must be in [0, {stored.shape[1] - 1}], got "
+                     f"{start_state}")
+  rows = gen.choice(stored.shape[0], size=worlds, replace=worlds > stored.shape[0])
+  return np.asarray(stored[np.sort(rows), start_state], np.float64)
+
+
+def _workload(config: SimConfig, worlds: int, steps: int, seed: int,
+              start_data: str | None = None, start_state: int = 1):
+  """Start states and actions for one batch."""
+  gen = np.random.default_rng(seed)
+  v = config.num_vertices
+  start = _start_states(config, worlds, gen, start_data, start_state)
   pick = gen.integers(0, v, size=(worlds, 2))
   two = gen.random(worlds) < 0.5
-  g1 = flat[pick[:, 0], :2]
-  g2 = np.where(two[:, None], flat[pick[:, 1], :2], g1)
+  idx = np.arange(worlds)
+  g1 = start[idx, pick[:, 0], :2]
+  g2 = np.where(two[:, None], start[idx, pick[:, 1], :2], g1)
   if steps > 0:
     # Horizontal travel of exactly `steps` steps (at least the lift), random direction.
     length = max(steps * config.timestep / config.frame_dt * config.speed, config.lift_height)
@@ -85,7 +111,7 @@ def _workload(config: SimConfig, worlds: int, steps: int, seed: int):
   else:
     disp = gen.uniform(-1.4, 1.4, size=(worlds, 2))
   actions = np.concatenate([g1, g2, disp], axis=1)
-  return np.broadcast_to(flat, (worlds, v, 3)).copy(), actions
+  return start, actions
 
 
 def sim_task() -> list[dict]:
@@ -117,7 +143,8 @@ def sim_task() -> list[dict]:
     t0 = time.perf_counter()
     slots = _SLOTS.value if _BACKEND.value == "mjx" and _SLOTS.value else worlds
     sim = backends.make_simulator(config, _BACKEND.value, batch_size=slots, **options)
-    x, a = _workload(config, worlds, _STEPS.value, _SEED.value)
+    x, a = _workload(config, worlds, _STEPS.value, _SEED.value, _START_DATA.value,
+                     _START_STATE.value)
     res = sim.simulate(x, a)
     first = time.perf_counter() - t0
     times, overflow, diverged = [], bool(res.overflow.any()), int(res.diverged.sum())
@@ -133,6 +160,8 @@ def sim_task() -> list[dict]:
     row = {
         "backend": _BACKEND.value, "grid": grid, "vertices": config.num_vertices,
         "worlds": worlds, "slots": slots, "graph_mode": mode or "default",
+        "start": (f"state {_START_STATE.value} of {_START_DATA.value}" if _START_DATA.value
+                  else "flat"),
         "timestep": config.timestep,
         "solver_iterations": config.solver_iterations, "ls_iterations": config.ls_iterations,
         "steps_per_world": int(res.world_steps.max()), "world_steps": steps,
@@ -423,7 +452,10 @@ def main(argv):
   del argv
   if _TASK.value not in TASKS:
     raise app.UsageError(f"--task must be one of {sorted(TASKS)}, got {_TASK.value!r}")
-  rows = TASKS[_TASK.value]()
+  try:
+    rows = TASKS[_TASK.value]()
+  except (ValueError, FileNotFoundError) as err:  # bad flag values, named by the error
+    raise app.UsageError(str(err)) from err
   print(_table(rows))
   if _OUT.value:
     with open(_OUT.value, "w") as f:

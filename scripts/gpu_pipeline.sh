@@ -13,7 +13,7 @@
 # run on a tiny cloth: GEN_FLAGS="--grid=5 --num_train=6 ..."; see BUILD_NOTES.md).
 # A Warp kernel cache carried as .warpcache/warp_cache.tgz.* is restored
 # first (it skips ~330 s of kernel builds), and this machine's is saved to
-# $WORK/export/warp/ after generation.
+# $WORK/export/warp/ after generation; so is a cut-off dataset carried as .gpudata/.
 set -u
 WORK=${WORK:-/tmp/emdjax_gpu}
 DEADLINE_S=${DEADLINE_S:-1400}
@@ -40,6 +40,13 @@ export PYTHONPATH="$HOME/gpusite:$WORK/src"
 if ls .warpcache/warp_cache.tgz.* >/dev/null 2>&1; then
   mkdir -p ~/.cache && cat .warpcache/warp_cache.tgz.* | tar xzf - -C ~/.cache && \
     log "restored the Warp kernel cache"
+fi
+
+# A dataset directory carried as .gpudata/data.tgz.* (gpu_wait.sh EXPORT=rawdata of a
+# cut-off run) is restored first: the generator resumes it where it stopped.
+if ls .gpudata/data.tgz.* >/dev/null 2>&1 && [ ! -e "$WORK/data" ]; then
+  cat .gpudata/data.tgz.* | tar xzf - -C "$WORK" && \
+    log "restored a carried dataset: $(tr -d ' \n' < "$WORK/data/progress.json" | cut -c1-40)"
 fi
 
 log "generate: batch $BATCH"

@@ -52,6 +52,22 @@ def test_incomplete_is_not_loadable_and_resumes(tmp_path):
   np.testing.assert_array_equal(dataset.load(path, "train").vertices[:, 0, 0, 0], [0, 1, 2])
 
 
+def test_finished_vertices_of_a_dataset_complete_or_not(tmp_path):
+  path = str(tmp_path / "d")
+  w = _write(path, chunks=0)
+  with pytest.raises(ValueError, match="no finished sequence"):
+    dataset.finished_vertices(path)
+  _write(path, chunks=2)  # 4 of 5 sequences
+  got = dataset.finished_vertices(path)
+  assert got.shape == (4, 3, 4, 3) and isinstance(got, np.memmap)
+  np.testing.assert_array_equal(got[:, 0, 0, 0], [0, 1, 2, 3])
+  _write(path).finalize()
+  assert dataset.finished_vertices(path).shape[0] == 5
+  with pytest.raises(FileNotFoundError, match="no dataset"):
+    dataset.finished_vertices(str(tmp_path / "nothing"))
+  del w
+
+
 def test_refusals(tmp_path):
   path = str(tmp_path / "d")
   _write(path).finalize()

@@ -13,14 +13,21 @@ import sys
 import numpy as np
 import pytest
 
+from emdjax.data import dataset
+from emdjax.sim import cloth
+from emdjax.sim.config import SimConfig
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY_MODEL = ["--features=2,2,2,2,2,4"]
 
 
-def _run(script, *args, timeout=600):
+def _run(script, *args, timeout=600, check=True):
+  """The script's stdout; with ``check=False`` the finished process, whatever its code."""
   proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), *args],
                         cwd=ROOT, capture_output=True, text=True, timeout=timeout,
                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+  if not check:
+    return proc
   assert proc.returncode == 0, f"{script} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
   return proc.stdout
 
@@ -156,6 +163,22 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   rows = json.load(open(out))["rows"]
   assert len(rows) == 1 and rows[0]["world_steps"] >= 2 * 20 and rows[0]["slots"] == 2
   assert rows[0]["world_steps_per_s"] > 0 and rows[0]["graph_mode"] == "default"
+  assert rows[0]["start"] == "flat"
+  # From stored (here: flat-start, i.e. dragged) states of a dataset, even an unfinished one.
+  data = tmp_path / "data"
+  w = dataset.DatasetWriter(str(data), {"a": 1}, 4, 2, 25, 2,
+                            {"train": (0, 2), "test": (2, 3), "validation": (3, 4)})
+  flat = cloth.flat_vertices(SimConfig(grid=5))
+  w.write_chunk(0, np.broadcast_to(flat + [0.1, 0.0, 0.0], (2, 3, 25, 3)),
+                np.zeros((2, 2, 6)), np.ones((2, 2)), 0)
+  out = tmp_path / "sim_from_data.json"
+  _run("benchmark.py", "--task=sim", "--backend=cpu", "--grid=5", "--worlds=2",
+       "--steps=20", "--repeats=0", f"--start_data={data}", "--start_state=2", f"--out={out}")
+  row = json.load(open(out))["rows"][0]
+  assert row["start"] == f"state 2 of {data}" and row["world_steps"] >= 2 * 20
+  bad = _run("benchmark.py", "--task=sim", "--backend=cpu", "--grid=7", "--worlds=1",
+             "--steps=20", "--repeats=0", f"--start_data={data}", check=False)
+  assert bad.returncode != 0 and "holds 25 vertices per state" in bad.stderr
   out = tmp_path / "plan.json"
   _run("benchmark.py", "--task=plan", "--plan_lengths=1", "--plan_batch=2", "--repeats=1",
        "--plan_patience=1", "--grad_mode=reverse,forward", f"--out={out}")

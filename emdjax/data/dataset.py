@@ -127,6 +127,35 @@ def load(path: str, split: str) -> Split:
   return Split(*arrays)
 
 
+def finished_vertices(path: str) -> np.ndarray:
+  """Vertex states of the sequences written so far, of a dataset complete or not.
+
+  For benchmarks and probes that need realistic (folded) cloth states before a
+  dataset is finished; training and evaluation use ``load``, which refuses an
+  incomplete dataset.
+
+  Returns:
+    A read-only memory map [N, L + 1, V, 3] of the first ``chunks_done`` chunks.
+
+  Raises:
+    FileNotFoundError: no dataset at ``path``.
+    ValueError: an unsupported format version, or no chunk written yet.
+  """
+  meta = load_meta(path)
+  if meta.get("format_version") != FORMAT_VERSION:
+    raise ValueError(f"dataset at {path!r} has format_version "
+                     f"{meta.get('format_version')!r}; this code reads {FORMAT_VERSION}")
+  if meta.get("complete") is True:
+    done = int(meta["num_sequences"])
+  else:
+    progress = _read_json(os.path.join(path, "progress.json"))
+    done = min(int(progress["chunks_done"]) * int(meta["chunk_size"]),
+               int(meta["num_sequences"]))
+  if done == 0:
+    raise ValueError(f"dataset at {path!r} has no finished sequence yet")
+  return np.load(os.path.join(path, "vertices.npy"), mmap_mode="r")[:done]
+
+
 class DatasetWriter:
   """Preallocated, resumable writer of one dataset directory.
 
