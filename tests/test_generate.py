@@ -239,8 +239,25 @@ def test_mjx_generation_with_refilled_slots(tmp_path, monkeypatch):
   path = str(tmp_path / "mjx")
   summary = generate.generate(path, sim, gen, backend="mjx", batch_size=3, progress=False)
   assert summary["sequences"] == 4
-  assert json.load(open(os.path.join(path, "meta.json")))["complete"] is True
+  meta = json.load(open(os.path.join(path, "meta.json")))
+  assert meta["complete"] is True
+  # A flat 5 x 5 cloth dragged 10 cm makes no EPA trouble; the count is recorded.
+  assert meta["generation"]["mjx_epa_horizon_worlds"] == 0
   train = dataset.load(path, "train")
   assert train.vertices.shape == (2, 4, 25, 3) and np.isfinite(train.vertices).all()
   # One call per round of 4 worlds (plus redraws), each more worlds than the 3 slots.
   assert calls and calls[0] == (4, 3)
+
+
+def test_defaults_still_resume_the_gpu_dataset_of_session_5():
+  """The first 1,000 sequences of the default dataset exist (MJX warp, H200, session
+  5; BUILD_NOTES.md) and the next GPU session resumes them: that needs the defaults'
+  spec unchanged. A change of a SimConfig/GenerateConfig default (or a new field)
+  fails here: then regenerate from scratch on purpose and update this record."""
+  path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                      "experiments", "results", "gpu_dataset_s5_spec.json")
+  stored = json.load(open(path))["spec"]
+  now = json.loads(json.dumps({"sim_config": dataclasses.asdict(SimConfig()),
+                               "generate_config": dataclasses.asdict(GenerateConfig()),
+                               "backend": "mjx"}))
+  assert now == stored, dataset._spec_diff(stored, now)  # pylint: disable=protected-access

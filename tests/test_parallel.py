@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import types
 from typing import NamedTuple
 
 import jax
@@ -361,6 +362,11 @@ def test_sharded_simulator_refusals():
         dataclasses.replace(SIM, grid=6), nthread=1)])
   split = sim_sharded.ShardedSimulator([part, part])
   assert split.batch_size == 4
+  # C MuJoCo parts count no EPA overflows: the generator then records none.
+  assert not hasattr(split, "epa_horizon_worlds")
+  counting = types.SimpleNamespace(config=SIM, backend="cpu", batch_size=2,
+                                   epa_horizon_worlds=3)
+  assert sim_sharded.ShardedSimulator([counting, part, counting]).epa_horizon_worlds == 6
   with pytest.raises(ValueError, match="more than this simulator's batch_size 4"):
     split.simulate(*_sim_inputs(5, 0))
   with pytest.raises(ValueError, match="count >= 1 of C MuJoCo simulators"):

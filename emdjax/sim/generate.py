@@ -259,8 +259,14 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
         summary["generated"] += len(acts)
         if bar is not None:
           bar.update(len(acts))
+          # Why draws were redrawn and (MJX) dropped EPA contacts, so a log of a run
+          # cut off before its summary still says so.
+          why = ",".join(f"{k}:{v}" for k, v in rejections["reasons"].items() if v)
+          extra = {"why": why} if why else {}
+          if hasattr(simulator, "epa_horizon_worlds"):
+            extra["epa_worlds"] = int(simulator.epa_horizon_worlds)
           bar.set_postfix(world_steps_per_s=f"{world_steps / (time.perf_counter() - t0):.0f}",
-                          rejected=sum(writer.rejected))
+                          rejected=sum(writer.rejected), **extra)
         if stop_after_chunks is not None and writer.chunks_done >= stop_after_chunks:
           raise StopGeneration(f"stopped after {writer.chunks_done} chunks (test hook)")
   finally:

@@ -80,6 +80,15 @@ class ShardedSimulator:
         out[key] = max(out.get(key, value), value)
     return out
 
+  @property
+  def epa_horizon_worlds(self) -> int:
+    """Worlds of all parts whose EPA horizon overflowed (MJX parts count them;
+    ``AttributeError`` when no part does, as for a C MuJoCo simulator)."""
+    parts = [sim for sim in self.simulators if hasattr(sim, "epa_horizon_worlds")]
+    if not parts:
+      raise AttributeError("no part of this simulator counts EPA horizon overflows")
+    return int(sum(sim.epa_horizon_worlds for sim in parts))
+
   def shares(self, num_worlds: int) -> list[slice]:
     """The contiguous share of each part in a call of ``num_worlds`` worlds (sizes
     differ by at most one, the first ones larger).
