@@ -114,6 +114,21 @@ def _workload(config: SimConfig, worlds: int, steps: int, seed: int,
   return start, actions
 
 
+def _divergence_breakdown(sim, res) -> dict:
+  """Why the last call's worlds diverged, and (MJX) how many had an EPA contact
+  dropped, overall and among the diverged ones (is EPA behind the rest-check
+  failures?)."""
+  from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
+  reasons = backends.divergence_reasons(sim.config, res.vertices, res.max_speed,
+                                        res.failed, res.overflow)
+  out = {"diverged_reasons": {k: int(v.sum()) for k, v in reasons.items() if v.any()}}
+  epa = getattr(sim, "last_epa_horizon", None)
+  if epa is not None and len(epa) == len(res.diverged):
+    out["epa_worlds"] = int(epa.sum())
+    out["diverged_with_epa"] = int((epa & res.diverged).sum())
+  return out
+
+
 def sim_task() -> list[dict]:
   """World-steps/s per grid and batch size."""
   from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
@@ -169,6 +184,7 @@ def sim_task() -> list[dict]:
         "vertex_steps_per_s": steps * config.num_vertices / wall,
         "padded_world_steps_per_s": padded / wall,
         "first_call_s": first, "overflow": overflow, "diverged": diverged,
+        **_divergence_breakdown(sim, res),
         "naconmax_per_world": getattr(sim, "naconmax_per_world", None),
         "njmax": getattr(sim, "njmax", None), "oom_shrinks": getattr(sim, "shrinks", 0),
         "buffer_peaks": getattr(sim, "peak_usage", None), **_peak_memory(),

@@ -164,6 +164,9 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   assert len(rows) == 1 and rows[0]["world_steps"] >= 2 * 20 and rows[0]["slots"] == 2
   assert rows[0]["world_steps_per_s"] > 0 and rows[0]["graph_mode"] == "default"
   assert rows[0]["start"] == "flat"
+  # No settling in the fixed-step mode: a dragged cloth is still moving at the end.
+  assert rows[0]["diverged"] == 2 and rows[0]["diverged_reasons"] == {"not_at_rest": 2}
+  assert "epa_worlds" not in rows[0]  # C MuJoCo: no EPA count
   # From stored (here: flat-start, i.e. dragged) states of a dataset, even an unfinished one.
   data = tmp_path / "data"
   w = dataset.DatasetWriter(str(data), {"a": 1}, 4, 2, 25, 2,

@@ -295,6 +295,7 @@ class MjxSimulator:
     self.max_regrow = max_regrow
     self.peak_usage: dict[str, int] = {}
     self.epa_horizon_worlds = 0  # worlds whose EPA horizon overflowed, over all calls
+    self.last_epa_horizon = np.zeros(0, bool)  # per world of the last simulate call
     self.model = cloth.build_model(config)
     # MuJoCo Warp refuses the flag (it never auto-resets a world anyway).
     self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
@@ -405,7 +406,8 @@ class MjxSimulator:
           or not self._grow(bits[worlds], peak)):
         break
     overflow = (bits & _CORRUPT_BITS) != 0
-    epa = int(np.count_nonzero(bits & _EPA_HORIZON_BIT))
+    self.last_epa_horizon = (bits & _EPA_HORIZON_BIT) != 0  # [B], this call's worlds
+    epa = int(np.count_nonzero(self.last_epa_horizon))
     self.epa_horizon_worlds += epa
     self.peak_usage["epa_horizon_worlds"] = epa
     qpos = qpos.reshape(b, v, 3)
