@@ -224,7 +224,8 @@ class MjxSimulator:
   V = 441) in the first manipulation of 725 worlds, while 512 random manipulations
   from the flat state peaked at 3.3 V. So the default is 10 V contacts (1.6x the
   highest demand measured) and 8 V rows (measured peak: 4.2 V); BUILD_NOTES.md,
-  "GPU run".
+  "GPU run". Overflow bit 8 (EPA_HORIZON, a dropped contact, not a full buffer) keeps
+  the world and is only counted (``epa_horizon_worlds``, ``last_epa_horizon``).
 
   Growing buffers (``grow_on_overflow``, default on): every step records the peak
   demand of the pooled contact counters (``ncollision``, ``nacon``) and of the
