@@ -122,6 +122,10 @@ def _divergence_breakdown(sim, res) -> dict:
   reasons = backends.divergence_reasons(sim.config, res.vertices, res.max_speed,
                                         res.failed, res.overflow)
   out = {"diverged_reasons": {k: int(v.sum()) for k, v in reasons.items() if v.any()}}
+  moved = res.max_speed[res.grasped]
+  if moved.size:  # fastest vertex at the end (the rest check compares it to rest_speed)
+    out["end_speed_m_s"] = {q: float(np.percentile(moved, p))
+                            for q, p in (("p50", 50), ("p90", 90), ("max", 100))}
   epa = getattr(sim, "last_epa_horizon", None)
   if epa is not None and len(epa) == len(res.diverged):
     out["epa_worlds"] = int(epa.sum())

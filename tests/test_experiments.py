@@ -166,6 +166,8 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   assert rows[0]["start"] == "flat"
   # No settling in the fixed-step mode: a dragged cloth is still moving at the end.
   assert rows[0]["diverged"] == 2 and rows[0]["diverged_reasons"] == {"not_at_rest": 2}
+  speeds = rows[0]["end_speed_m_s"]
+  assert 0.5 < speeds["p50"] <= speeds["p90"] <= speeds["max"]  # above rest_speed
   assert "epa_worlds" not in rows[0]  # C MuJoCo: no EPA count
   # From stored (here: flat-start, i.e. dragged) states of a dataset, even an unfinished one.
   data = tmp_path / "data"
