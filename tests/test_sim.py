@@ -312,7 +312,7 @@ def test_mjx_epa_horizon_bit_is_counted_not_rerun(monkeypatch):
   assert calls == [[0, 1, 2], [1]]  # only the broadphase overflow ran again
   assert not res.overflow.any() and not res.diverged.any()
   assert sim.naconmax_per_world > before
-  assert sim.epa_horizon_worlds == 1 and sim.peak_usage["epa_horizon_worlds"] == 1
+  assert sim.epa_horizon_worlds == 1
   assert sim.last_epa_horizon.tolist() == [True, False, False]
 
   first_bits = {0: 1 << 7, 1: 0, 2: (1 << 8) | (1 << 9)}

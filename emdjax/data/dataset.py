@@ -98,6 +98,13 @@ def split_range(meta: dict, split: str) -> tuple[int, int]:
   return int(start), int(stop)
 
 
+def _check_format(meta: dict, path: str) -> None:
+  """Raises ``ValueError`` unless the dataset's ``format_version`` is this code's."""
+  if meta.get("format_version") != FORMAT_VERSION:
+    raise ValueError(f"dataset at {path!r} has format_version "
+                     f"{meta.get('format_version')!r}; this code reads {FORMAT_VERSION}")
+
+
 def load(path: str, split: str) -> Split:
   """One split of a complete dataset, memory-mapped (nothing is read until used).
 
@@ -118,9 +125,7 @@ def load(path: str, split: str) -> Split:
     raise IncompleteDatasetError(
         f"dataset at {path!r} is incomplete (generation was interrupted or is running); "
         f"rerun the generator with the same arguments to finish it")
-  if meta.get("format_version") != FORMAT_VERSION:
-    raise ValueError(f"dataset at {path!r} has format_version "
-                     f"{meta.get('format_version')!r}; this code reads {FORMAT_VERSION}")
+  _check_format(meta, path)
   start, stop = split_range(meta, split)
   arrays = [np.load(os.path.join(path, f"{name}.npy"), mmap_mode="r")[start:stop]
             for name in _ARRAYS]
@@ -142,9 +147,7 @@ def finished_vertices(path: str) -> np.ndarray:
     ValueError: an unsupported format version, or no chunk written yet.
   """
   meta = load_meta(path)
-  if meta.get("format_version") != FORMAT_VERSION:
-    raise ValueError(f"dataset at {path!r} has format_version "
-                     f"{meta.get('format_version')!r}; this code reads {FORMAT_VERSION}")
+  _check_format(meta, path)
   if meta.get("complete") is True:
     done = int(meta["num_sequences"])
   else:

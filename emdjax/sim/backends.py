@@ -271,8 +271,7 @@ class MjxSimulator:
     self.batch_size = batch_size
     self.naconmax_per_world = naconmax_per_world or 10 * v
     self.njmax = njmax or 8 * v
-    steps_per_frame = int(np.ceil(config.frame_dt / config.timestep - 1e-9))
-    self.chunk_steps = chunk_steps or steps_per_frame
+    self.chunk_steps = chunk_steps or manip.steps_per_frame(config)
     for name, value in (("naconmax_per_world", self.naconmax_per_world),
                         ("njmax", self.njmax), ("chunk_steps", self.chunk_steps)):
       if not isinstance(value, int) or value < 1:
@@ -408,9 +407,7 @@ class MjxSimulator:
         break
     overflow = (bits & _CORRUPT_BITS) != 0
     self.last_epa_horizon = (bits & _EPA_HORIZON_BIT) != 0  # [B], this call's worlds
-    epa = int(np.count_nonzero(self.last_epa_horizon))
-    self.epa_horizon_worlds += epa
-    self.peak_usage["epa_horizon_worlds"] = epa
+    self.epa_horizon_worlds += int(np.count_nonzero(self.last_epa_horizon))
     qpos = qpos.reshape(b, v, 3)
     qvel = qvel.reshape(b, v, 3)
     if overflow.any() and self.raise_on_overflow:

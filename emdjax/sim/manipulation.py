@@ -93,6 +93,11 @@ def num_move_steps(displacement_norm, config: SimConfig) -> np.ndarray:
   return np.ceil(t / config.timestep - 1e-9).astype(np.int64)
 
 
+def steps_per_frame(config: SimConfig) -> int:
+  """Physics steps in one frame, ``frame_dt / timestep`` rounded up."""
+  return int(math.ceil(config.frame_dt / config.timestep - 1e-9))
+
+
 def num_settle_steps(config: SimConfig) -> int:
   """Physics steps after release: ``settle_frames`` frames, rounded up."""
   return int(math.ceil(config.settle_frames * config.frame_dt / config.timestep - 1e-9))

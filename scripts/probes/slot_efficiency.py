@@ -39,7 +39,7 @@ def refilled(steps: np.ndarray, slots: int, chunk: int) -> float:
 
 def main(worlds=(1450, 2900), slots: int = 512, seed: int = 0):
   c = SimConfig()
-  chunk = int(np.ceil(c.frame_dt / c.timestep - 1e-9))
+  chunk = manip.steps_per_frame(c)
   g = np.random.default_rng(seed)
   for w in worlds:
     d = np.linalg.norm(g.uniform(-1.4, 1.4, (w, 2)), axis=1)
