@@ -50,9 +50,9 @@ if ls .gpudata/data.tgz.* >/dev/null 2>&1 && [ ! -e "$WORK/data" ]; then
 fi
 
 log "generate: batch $BATCH"
-# GEN_POOL: chunks of 50 sequences simulated (and then written) together; the default
-# pools all of them (each round one call through the refilled slots), a smaller pool
-# writes the dataset in parts.
+# GEN_POOL: chunks of 50 sequences simulated together; the default pools all of them
+# (MJX streams every sequence's manipulations through the refilled slots, and each chunk
+# is written as soon as it and the ones before it are done).
 # A failed run is resumed once (the generator keeps the chunks it wrote and finishes
 # the same dataset), while at least half the time is left.
 for attempt in 1 2; do

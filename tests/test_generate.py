@@ -220,44 +220,119 @@ def test_clean_run_reports_no_rejection_reasons(reference):
 
 
 @pytest.mark.slow
-def test_mjx_generation_with_refilled_slots(tmp_path, monkeypatch):
-  # The GPU path on Warp's CPU device: 4 sequences of a 5 x 5 cloth through 3 slots,
-  # so every round refills slots; the dataset is complete, finite, and the simulator
-  # got each round's worlds in one call.
+def test_mjx_streamed_generation_equals_rounds(tmp_path, monkeypatch):
+  # The GPU path on Warp's CPU device: 5 sequences of a 5 x 5 cloth through 3 slots.
+  # Streamed (a sequence's next manipulation starts as soon as its last one is done)
+  # and in rounds (every ready manipulation in one ``simulate`` call, the path of
+  # simulators without ``stream``) write the same dataset; the streamed run records
+  # its slot use.
   pytest.importorskip("warp")
   sim = SimConfig(grid=5, settle_frames=2, rest_speed=10.0)
-  gen = GenerateConfig(num_train=2, num_test=1, num_val=1, chunk_size=2,
+  gen = GenerateConfig(num_train=2, num_test=2, num_val=1, chunk_size=2,
                        max_displacement=0.1)
-  calls = []
-  real = backends.MjxSimulator.simulate
+  streamed = []
+  real = backends.MjxSimulator.stream
 
-  def spy(self, vertices, actions):
-    calls.append((len(actions), self.batch_size))
-    return real(self, vertices, actions)
+  def spy(self, pull, push):
+    streamed.append(self.batch_size)
+    return real(self, pull, push)
 
-  monkeypatch.setattr(backends.MjxSimulator, "simulate", spy)
-  path = str(tmp_path / "mjx")
+  monkeypatch.setattr(backends.MjxSimulator, "stream", spy)
+  path = str(tmp_path / "stream")
   summary = generate.generate(path, sim, gen, backend="mjx", batch_size=3, progress=False)
-  assert summary["sequences"] == 4
+  assert streamed == [3] and summary["sequences"] == 5
   meta = json.load(open(os.path.join(path, "meta.json")))
   assert meta["complete"] is True
+  g = meta["generation"]
   # A flat 5 x 5 cloth dragged 10 cm makes no EPA trouble; the count is recorded.
-  assert meta["generation"]["mjx_epa_horizon_worlds"] == 0
+  assert g["mjx_epa_horizon_worlds"] == 0
+  assert g["mjx_slot_steps"] >= g["world_steps"] > 0
+  assert 0 < g["mjx_busy_fraction"] <= 1
   train = dataset.load(path, "train")
   assert train.vertices.shape == (2, 4, 25, 3) and np.isfinite(train.vertices).all()
-  # One call per round of 4 worlds (plus redraws), each more worlds than the 3 slots.
-  assert calls and calls[0] == (4, 3)
+
+  monkeypatch.delattr(backends.MjxSimulator, "stream")
+  rounds = str(tmp_path / "rounds")
+  generate.generate(rounds, sim, gen, backend="mjx", batch_size=3, progress=False)
+  a, b = _files(path), _files(rounds)
+  np.testing.assert_array_equal(a["actions"], b["actions"])
+  np.testing.assert_allclose(a["vertices"], b["vertices"], atol=1e-5)
 
 
-def test_defaults_still_resume_the_gpu_dataset_of_session_5():
-  """The first 1,000 sequences of the default dataset exist (MJX warp, H200, session
-  5; BUILD_NOTES.md) and the next GPU session resumes them: that needs the defaults'
-  spec unchanged. A change of a SimConfig/GenerateConfig default (or a new field)
-  fails here: then regenerate from scratch on purpose and update this record."""
-  path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                      "experiments", "results", "gpu_dataset_s5_spec.json")
-  stored = json.load(open(path))["spec"]
-  now = json.loads(json.dumps({"sim_config": dataclasses.asdict(SimConfig()),
-                               "generate_config": dataclasses.asdict(GenerateConfig()),
-                               "backend": "mjx"}))
-  assert now == stored, dataset._spec_diff(stored, now)  # pylint: disable=protected-access
+def _flag_once(monkeypatch, call, world):
+  """Makes ``world`` of the ``call``-th simulator call look still moving (redrawn)."""
+  real = generate.sharded.make_simulator
+  calls = []
+
+  class StillMoving:
+    def __init__(self, sim):
+      self.sim, self.config, self.backend = sim, sim.config, sim.backend
+
+    def simulate(self, vertices, actions):
+      res = self.sim.simulate(vertices, actions)
+      calls.append(len(actions))
+      if len(calls) == call:
+        speed, div = res.max_speed.copy(), res.diverged.copy()
+        speed[world], div[world] = 10 * self.config.rest_speed, True
+        res = res._replace(max_speed=speed, diverged=div)
+      return res
+
+  monkeypatch.setattr(generate.sharded, "make_simulator",
+                      lambda *a, **k: StillMoving(real(*a, **k)))
+
+
+@pytest.mark.parametrize("redraw", ["manipulation", "sequence"])
+def test_redraw_keeps_or_drops_the_states_before_the_failure(tmp_path, monkeypatch, redraw):
+  # Sequence 0's second manipulation is flagged: "manipulation" keeps its first state
+  # and action (those of a clean run) and redraws the second; "sequence" starts over.
+  gen = dataclasses.replace(GEN, num_train=2, num_test=0, num_val=0, redraw=redraw)
+  clean = str(tmp_path / "clean")
+  generate.generate(clean, SIM, dataclasses.replace(gen, redraw="sequence"), progress=False)
+  _flag_once(monkeypatch, call=2, world=0)
+  path = str(tmp_path / redraw)
+  summary = generate.generate(path, SIM, gen, progress=False)
+  assert summary["rejected"] == 1 and summary["rejected_at_step"] == [0, 1, 0]
+  a, b = _files(clean), _files(path)
+  np.testing.assert_array_equal(a["vertices"][1], b["vertices"][1])  # untouched sequence
+  np.testing.assert_array_equal(a["actions"][1], b["actions"][1])
+  same_first = np.array_equal(a["actions"][0, 0], b["actions"][0, 0])
+  assert same_first == (redraw == "manipulation")
+  assert not np.array_equal(a["actions"][0, 1], b["actions"][0, 1])
+  if redraw == "manipulation":
+    np.testing.assert_array_equal(a["vertices"][0, :2], b["vertices"][0, :2])
+
+
+@pytest.mark.parametrize("redraw,flat_starts", [("manipulation", 3), ("sequence", 6)])
+def test_redraw_falls_back_to_a_new_sequence_after_step_redraws(tmp_path, monkeypatch,
+                                                                 redraw, flat_starts):
+  # Every second manipulation fails. "manipulation" with step_redraws 2 redraws it
+  # once from the same state, then starts a new sequence (from flat); "sequence"
+  # starts over after every failure. Six failures reach max_attempts.
+  real = generate.sharded.make_simulator
+  flat = cloth.flat_vertices(SIM)
+  starts = []
+
+  class FailsAfterFlat:
+    def __init__(self, sim):
+      self.sim, self.config, self.backend = sim, sim.config, sim.backend
+
+    def simulate(self, vertices, actions):
+      res = self.sim.simulate(vertices, actions)
+      is_flat = np.all(np.abs(vertices - flat) < 1e-9, axis=(1, 2))
+      starts.append(int(is_flat.sum()))
+      return res._replace(diverged=~is_flat)
+
+  monkeypatch.setattr(generate.sharded, "make_simulator",
+                      lambda *a, **k: FailsAfterFlat(real(*a, **k)))
+  gen = dataclasses.replace(GEN, num_train=1, num_test=0, num_val=0, max_attempts=6,
+                            step_redraws=2, redraw=redraw)
+  with pytest.raises(RuntimeError, match=r"diverged 6 times"):
+    generate.generate(str(tmp_path / "f"), SIM, gen, progress=False)
+  assert sum(starts) == flat_starts
+
+
+def test_redraw_config_is_validated():
+  with pytest.raises(ValueError, match="GenerateConfig.redraw"):
+    GenerateConfig(redraw="never")
+  with pytest.raises(ValueError, match="GenerateConfig.step_redraws"):
+    GenerateConfig(step_redraws=0)

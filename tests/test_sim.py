@@ -370,3 +370,108 @@ def test_batch_step_strict_and_tolerant():
   np.testing.assert_allclose(out[0, :, 0], 1.0)  # fine world: simulated
   np.testing.assert_allclose(out[1], 0.0)  # non-finite world: keeps its input
   np.testing.assert_allclose(out[2, :, 0], 1.0)  # finite but not at rest: kept as simulated
+
+
+def _fake_slot_loop(monkeypatch, sim, bits_of=lambda key, run: 0, oom_at_or_above=None):
+  """Replaces the Warp slots of ``sim`` by instant ones: each job ends at its start state
+  at rest, with overflow bits ``bits_of(key, run)`` (``run``: 0 for the first loop);
+  a loop with ``oom_at_or_above`` slots or more takes its first jobs and then raises
+  Warp's out-of-memory error. Returns the list of (slots, keys run) per loop."""
+  pytest.importorskip("warp")
+  loops = []
+
+  def fake(take, give, inflight):
+    n = sim.batch_size
+    ran = []
+    loops.append((n, ran))
+    inflight.clear()
+    while True:
+      jobs = take(n)
+      if not jobs:
+        break
+      for key, job in jobs:
+        inflight[key] = job
+      if oom_at_or_above is not None and n >= oom_at_or_above:
+        raise RuntimeError("Failed to allocate 4335206400 bytes on device 'cuda:0'")
+      keys = [key for key, _ in jobs]
+      ran.extend(keys)
+      for key in keys:
+        del inflight[key]
+      qp = np.stack([np.asarray(job[0], np.float64) for _, job in jobs])
+      give(keys, qp, qp * 0, np.array([bits_of(k, len(loops) - 1) for k in keys], np.int64))
+    return np.array([5000, 10, 0], np.int64)
+
+  monkeypatch.setattr(sim, "_slot_loop", fake)
+  return loops
+
+
+def _chain(cfg, n, length):
+  """pull/push for ``n`` items of ``length`` manipulations each: item (i, j + 1) is
+  ready once (i, j) is pushed; an odd i's second manipulation grasps nothing."""
+  flat = cloth.flat_vertices(cfg)
+  corner = [*flat[0, :2], *flat[0, :2], 0.1, 0.0]
+  ready = [(i, 0) for i in range(n)]
+  got = {}
+
+  def pull(k):
+    out = []
+    while ready and len(out) < k:
+      i, j = ready.pop(0)
+      act = [5.0, 5.0, 5.0, 5.0, 0.1, 0.0] if (i % 2 and j == 1) else corner
+      out.append(((i, j), flat + [0.004 * i, 0, 0], np.array(act)))  # all within reach
+    return out
+
+  def push(keys, res):
+    for key, g, d in zip(keys, res.grasped, res.diverged):
+      assert key not in got
+      got[key] = (bool(g), bool(d))
+      if key[1] + 1 < length:
+        ready.append((key[0], key[1] + 1))
+
+  return pull, push, got
+
+
+def test_mjx_stream_chains_items_and_passes_ungrasped_ones_at_once(monkeypatch):
+  cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
+  sim = backends.make_simulator(cfg, "mjx", batch_size=2)
+  loops = _fake_slot_loop(monkeypatch, sim)
+  pull, push, got = _chain(cfg, n=3, length=3)
+  sim.stream(pull, push)
+  assert sorted(got) == [(i, j) for i in range(3) for j in range(3)]
+  assert got[(1, 1)] == (False, False)  # grasps nothing: pushed without a slot
+  assert all(g for key, (g, _) in got.items() if key != (1, 1))
+  assert len(loops) == 1 and (1, 1) not in loops[0][1] and len(loops[0][1]) == 8
+
+
+def test_mjx_stream_reruns_overflowed_worlds_with_grown_buffers(monkeypatch):
+  cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
+  sim = backends.make_simulator(cfg, "mjx", batch_size=2, raise_on_overflow=False)
+  # (0, 1) overflows the broadphase in the first loop, (2, 0) sets the EPA bit.
+  loops = _fake_slot_loop(monkeypatch, sim, bits_of=lambda key, run: (
+      1 << 2 if key == (0, 1) and run == 0 else 1 << 8 if key == (2, 0) else 0))
+  pull, push, got = _chain(cfg, n=3, length=2)
+  before = sim.naconmax_per_world
+  with pytest.warns(RuntimeWarning, match="rerunning the batch"):
+    sim.stream(pull, push)
+  assert [ran for _, ran in loops] == [[(0, 0), (1, 0), (2, 0), (0, 1), (2, 1)], [(0, 1)]]
+  assert sim.naconmax_per_world > before and sim.epa_horizon_worlds == 1
+  assert not any(d for _, d in got.values()) and len(got) == 6
+  # A bit with nothing to grow (7, islands) is pushed as overflowed, not rerun.
+  sim2 = backends.make_simulator(cfg, "mjx", batch_size=2, raise_on_overflow=False)
+  loops2 = _fake_slot_loop(monkeypatch, sim2, bits_of=lambda key, run: (
+      1 << 7 if key == (0, 0) else 0))
+  pull, push, got = _chain(cfg, n=2, length=1)
+  sim2.stream(pull, push)
+  assert len(loops2) == 1 and got[(0, 0)] == (True, True) and got[(1, 0)] == (True, False)
+
+
+def test_mjx_stream_out_of_memory_halves_slots_and_reruns_what_was_running(monkeypatch):
+  cfg = SimConfig(grid=5, settle_frames=1, rest_speed=10.0)
+  sim = backends.make_simulator(cfg, "mjx", batch_size=4)
+  loops = _fake_slot_loop(monkeypatch, sim, oom_at_or_above=4)
+  pull, push, got = _chain(cfg, n=5, length=2)
+  with pytest.warns(RuntimeWarning, match="batch of 4 worlds ran out of device memory"):
+    sim.stream(pull, push)
+  assert [n for n, _ in loops] == [4, 2] and sim.batch_size == 2
+  assert sorted(got) == [(i, j) for i in range(5) for j in range(2)]
+  assert loops[1][1][:4] == [(0, 0), (1, 0), (2, 0), (3, 0)]  # the interrupted ones first

@@ -295,6 +295,8 @@ class MjxSimulator:
     self.max_regrow = max_regrow
     self.peak_usage: dict[str, int] = {}
     self.epa_horizon_worlds = 0  # worlds whose EPA horizon overflowed, over all calls
+    self.slot_steps = 0  # slot-steps stepped over all calls (busy or idle slots)
+    self._regrows = 0
     self.last_epa_horizon = np.zeros(0, bool)  # per world of the last simulate call
     self.model = cloth.build_model(config)
     # MuJoCo Warp refuses the flag (it never auto-resets a world anyway).
@@ -423,67 +425,235 @@ class MjxSimulator:
     """Rolls ``worlds`` (indices into ``plan``) through ``batch_size`` slots, refilled
     as they finish; returns their qpos, qvel [len(worlds), 3 V] float64, overflow bits
     [len(worlds)] and the peak buffer demand [3]."""
-    import jax  # pylint: disable=g-import-not-at-top
-    import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-
-    n, v = self.batch_size, self.config.num_vertices
+    v = self.config.num_vertices
     out_q = np.zeros((len(worlds), 3 * v))
     out_v = np.zeros((len(worlds), 3 * v))
     out_b = np.zeros(len(worlds), np.int64)
     queue = list(range(len(worlds)))[::-1]  # rows of ``worlds``; pop() takes the next
-    slot = np.full(n, -1)  # the row each slot runs, -1 for none
+
+    def take(k):
+      rows = [queue.pop() for _ in range(min(k, len(queue)))]
+      return [(r, self._job(plan, worlds[r])) for r in rows]
+
+    def give(rows, qp, qv, bt):
+      out_q[rows], out_v[rows], out_b[rows] = qp, qv, bt
+
+    peak = self._slot_loop(take, give, {})
+    return out_q, out_v, out_b, peak
+
+  def _job(self, plan: _Plan, w: int) -> tuple:
+    """Slot inputs of world ``w`` of ``plan``: start qpos [3 V], pinned [3 V], (dx, dy),
+    move steps, total steps."""
+    return ((plan.vertices[w] - self.rest).reshape(-1), np.repeat(plan.pinned[w], 3),
+            plan.actions[w, 4:6], plan.move_steps[w], plan.total_steps[w])
+
+  def _slot_loop(self, take: Callable[[int], list], give: Callable[..., None],
+                 inflight: dict) -> np.ndarray:
+    """Runs jobs through ``batch_size`` slots until none is left.
+
+    Args:
+      take: ``take(k)`` returns at most ``k`` jobs ``(key, self._job(...))`` ready now
+        (fewer or none is fine: it is asked again whenever a slot frees up, so a job
+        may be created by ``give``).
+      give: ``give(keys, qpos, qvel, bits)`` receives the jobs that finished in one
+        chunk: keys (list), qpos, qvel [n, 3 V] float64, overflow bits [n] int64.
+      inflight: filled with ``key -> job`` for the jobs in the slots (what an
+        exception interrupted; empty after a normal return).
+
+    Returns:
+      The peak buffer demand [3] int64 (``ncollision``, ``nacon``, ``nefc``), also
+      stored with the capacities in ``peak_usage``.
+    """
+    import jax  # pylint: disable=g-import-not-at-top
+    import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+
+    n, v = self.batch_size, self.config.num_vertices
+    slot = [None] * n  # the key each slot runs, None for none
     start = np.zeros((n, 3 * v), np.float32)
     pinned = np.zeros((n, 3 * v), bool)
     disp = np.zeros((n, 2), np.float32)
     move = np.zeros(n, np.int32)
     total = np.zeros(n, np.int32)
+    inflight.clear()
 
     def load(slots):
-      for s in slots:
-        r = queue.pop() if queue else -1
-        slot[s] = r
-        if r < 0:  # nothing left: a flat cloth at rest that never steps
+      jobs = take(len(slots))
+      for i, s in enumerate(slots):
+        if i < len(jobs):
+          key, job = jobs[i]
+          slot[s] = key
+          inflight[key] = job
+          start[s], pinned[s], disp[s], move[s], total[s] = job
+        else:  # nothing to run: a flat cloth at rest that never steps
+          slot[s] = None
           start[s], pinned[s], disp[s], move[s], total[s] = 0.0, False, 0.0, 0, 0
-        else:
-          w = worlds[r]
-          start[s] = (plan.vertices[w] - self.rest).reshape(-1)
-          pinned[s] = np.repeat(plan.pinned[w], 3)
-          disp[s], move[s], total[s] = plan.actions[w, 4:6], plan.move_steps[w], plan.total_steps[w]
 
     def schedule():
       return jax.device_put((jnp.asarray(start), jnp.asarray(pinned), jnp.asarray(disp),
                              jnp.asarray(move), jnp.asarray(total)), self.device)
 
-    load(range(n))
+    load(list(range(n)))
     sched = schedule()
     fresh = self._init(jnp.zeros((n, 3 * v), jnp.float32), self.naconmax_per_world * n,
                        self.njmax)
     carry = jax.device_put((self._init(sched[0], self.naconmax_per_world * n, self.njmax),
                             jnp.zeros(n, jnp.int32), jnp.zeros(3, jnp.int32),
                             jnp.zeros(n, jnp.int32)), self.device)
-    while (slot >= 0).any():
+    busy = np.array([key is not None for key in slot])
+    while busy.any():
       carry = self._advance(self.mjx_model, carry, sched)
       self.compiled = True
+      self.slot_steps += n * self.chunk_steps
       k = np.asarray(jax.device_get(carry[3]))
-      done = (slot >= 0) & (k >= total)
+      done = busy & (k >= total)
       if not done.any():
         continue
       # Fetch only what is needed: the whole Data holds large constraint buffers.
       qp, qv, bt = jax.device_get((carry[0].qpos, carry[0].qvel, carry[1]))
       finished = np.nonzero(done)[0]
-      out_q[slot[finished]] = qp[finished]
-      out_v[slot[finished]] = qv[finished]
-      out_b[slot[finished]] = bt[finished]
-      load(finished)
+      keys = [slot[s] for s in finished]
+      for key in keys:
+        del inflight[key]
+      give(keys, np.asarray(qp[finished], np.float64), np.asarray(qv[finished], np.float64),
+           np.asarray(bt[finished], np.int64))
+      # Finished slots and idle ones take what is ready now (``give`` may have made
+      # new jobs).
+      free = done | ~busy
+      load(list(np.nonzero(free)[0]))
+      busy = np.array([key is not None for key in slot])
       sched = schedule()
-      carry = self._reset(carry, fresh, jnp.asarray(done), sched[0])
+      carry = self._reset(carry, fresh, jnp.asarray(free), sched[0])
     peak = np.asarray(jax.device_get(carry[2]), np.int64)
     del carry, fresh
     clear_graph_cache()
     self.peak_usage = {
         "ncollision": int(peak[0]), "nacon": int(peak[1]), "nefc": int(peak[2]),
         "naconmax": self.naconmax_per_world * n, "njmax": self.njmax}
-    return out_q, out_v, out_b, peak
+    return peak
+
+  def stream(self, pull: Callable[[int], list], push: Callable[[list, SimResult], None]
+             ) -> None:
+    """Simulates manipulations as they become ready, until none is left.
+
+    Unlike ``simulate``, the caller need not know all worlds up front: a slot that
+    frees up asks ``pull`` for more, so the next manipulation of a sequence can start
+    as soon as the previous one is done, while other sequences are still running (no
+    slot waits for a round of manipulations to finish). Each world is simulated
+    exactly as by ``simulate`` (fresh Data, same schedule), so results do not depend
+    on the order or the company.
+
+    Args:
+      pull: ``pull(k)`` returns at most ``k`` ready items ``(key, vertices [V, 3],
+        action [6])`` (keys hashable and unique among unfinished items; none is fine:
+        it is asked again whenever a slot frees up or a result was pushed).
+      push: ``push(keys, result)`` receives finished items with their ``SimResult``
+        (batch ``len(keys)``), in completion order; it may make new items for
+        ``pull``. An item that grasps nothing is pushed at once, unchanged.
+
+    Buffer overflows: worlds with corrupt overflow bits are held back and, once
+    nothing else is left, rerun with grown buffers (as ``simulate``: at most
+    ``max_regrow`` times); after that they are pushed with ``overflow`` set, or
+    raise with ``raise_on_overflow``. Out of device memory: with ``shrink_on_oom``
+    the slots are halved and the interrupted items start over.
+    """
+    c = self.config
+    rows: dict = {}  # key -> (vertices, action, pinned, move, total) of pulled items
+    front: list = []  # (key, job) to run before anything new: reruns, interrupted
+    held: dict = {}  # key -> overflow bits, worlds to rerun with grown buffers
+
+    def result(keys, qpos, speeds, bits, steps):
+      x = np.stack([rows[k][0] for k in keys])
+      plan = _Plan(x, np.stack([rows[k][1] for k in keys]),
+                   np.stack([rows[k][2] for k in keys]),
+                   np.array([rows[k][4] > 0 for k in keys]),
+                   np.array([rows[k][3] for k in keys], np.int64),
+                   np.array([rows[k][4] for k in keys], np.int64))
+      overflow = (bits & _CORRUPT_BITS) != 0
+      epa = (bits & _EPA_HORIZON_BIT) != 0
+      self.epa_horizon_worlds += int(np.count_nonzero(epa))
+      return _checks(c, plan, qpos, speeds, np.zeros(len(keys), bool), overflow, steps)
+
+    def take(k):
+      out = [front.pop(0) for _ in range(min(k, len(front)))]
+      while len(out) < k:
+        items = pull(k - len(out))
+        if not items:
+          break
+        keys = [it[0] for it in items]
+        plan = _plan(c, np.stack([it[1] for it in items]), np.stack([it[2] for it in items]))
+        idle = []
+        for i, key in enumerate(keys):
+          rows[key] = (plan.vertices[i], plan.actions[i], plan.pinned[i],
+                       int(plan.move_steps[i]), int(plan.total_steps[i]))
+          if plan.total_steps[i] > 0:
+            out.append((key, self._job(plan, i)))
+          else:
+            idle.append(i)
+        if idle:  # nothing grasped: the state stays as it is, at once
+          ik = [keys[i] for i in idle]
+          x = plan.vertices[idle]
+          res = result(ik, x, np.zeros(len(ik)), np.zeros(len(ik), np.int64),
+                       np.zeros(len(ik), np.int64))
+          for key in ik:
+            del rows[key]
+          push(ik, res)
+      return out
+
+    def finish(keys, qp, qv, bits):
+      if self.raise_on_overflow and ((bits & _CORRUPT_BITS) != 0).any():
+        raise RuntimeError(
+            f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits & _CORRUPT_BITS))}); "
+            f"peak demand {self.peak_usage}; raise naconmax_per_world "
+            f"({self.naconmax_per_world}) or njmax ({self.njmax})")
+      v = c.num_vertices
+      speeds = np.linalg.norm(qv.reshape(len(keys), v, 3), axis=-1).max(axis=1)
+      res = result(keys, qp.reshape(len(keys), v, 3) + self.rest, speeds, bits,
+                   np.array([rows[k][4] for k in keys], np.int64))
+      for key in keys:
+        del rows[key]
+      push(keys, res)
+
+    def give(keys, qp, qv, bits):
+      corrupt = (bits & _CORRUPT_BITS) != 0
+      if self.grow_on_overflow and corrupt.any() and self._regrows < self.max_regrow:
+        for i in np.nonzero(corrupt)[0]:
+          held[keys[i]] = (qp[i], qv[i], bits[i])
+        keep = np.nonzero(~corrupt)[0]
+        keys, qp, qv, bits = [keys[i] for i in keep], qp[keep], qv[keep], bits[keep]
+      if keys:
+        finish(keys, qp, qv, bits)
+
+    self._regrows = 0
+    inflight: dict = {}
+    while True:
+      try:
+        peak = self._slot_loop(take, give, inflight)
+      except Exception as e:  # pylint: disable=broad-except
+        if not (self.shrink_on_oom and self.batch_size > 1 and self.shrinks < self.max_shrink
+                and is_out_of_memory(e)):
+          raise
+        self._shrink(e)
+        front[:0] = list(inflight.items())
+        continue
+      if not held:
+        return
+      keys = list(held)
+      bits = np.array([held[k][2] for k in keys], np.int64)
+      self._regrows += 1
+      if not self._grow(bits, peak):  # nothing can help: they finish as they are
+        qp, qv = np.stack([held[k][0] for k in keys]), np.stack([held[k][1] for k in keys])
+        held.clear()
+        finish(keys, qp, qv, bits)
+        self._regrows = self.max_regrow
+        front.extend(take(self.batch_size))  # what finishing them made ready, if any
+        if not front:
+          return
+      else:
+        for key in keys:
+          x, a, pinned_v, mv, tot = rows[key]
+          front.append((key, ((x - self.rest).reshape(-1), np.repeat(pinned_v, 3), a[4:6],
+                              mv, tot)))
+      held.clear()
 
   def _shrink(self, error: Exception) -> None:
     """Halves ``batch_size`` after an out-of-memory ``error`` (see the class doc)."""

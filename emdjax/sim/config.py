@@ -93,6 +93,12 @@ class GenerateConfig:
   seed: int = 0
   chunk_size: int = 50  # sequences per resumable chunk (and per random stream)
   max_attempts: int = 20  # draws per sequence before a diverging config is an error
+  # After a manipulation fails the divergence check: "manipulation" redraws only it
+  # (and the later ones) from the state before it, "sequence" redraws the whole
+  # sequence from the flat cloth. "manipulation" falls back to a new sequence after
+  # ``step_redraws`` failures in a row at one manipulation.
+  redraw: str = "sequence"
+  step_redraws: int = 3
 
   def __post_init__(self):
     for f in ("num_train", "num_test", "num_val"):
@@ -107,6 +113,8 @@ class GenerateConfig:
     v.integer_at_least(self, "seed", 0)
     v.integer_at_least(self, "chunk_size", 1)
     v.integer_at_least(self, "max_attempts", 1)
+    v.one_of(self, "redraw", ("manipulation", "sequence"))
+    v.integer_at_least(self, "step_redraws", 1)
 
   @property
   def num_sequences(self) -> int:

@@ -24,6 +24,7 @@ before it is cut into batches (state order between steps is free).
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import importlib.metadata
 import platform
 import time
@@ -50,9 +51,11 @@ class _Draws:
     d = config.max_displacement
     self.displacement = gen.uniform(-d, d, size=(n, l, 2))
 
-  def replace_row(self, i: int, other: "_Draws") -> None:
-    self.two_hand[i], self.pick[i], self.displacement[i] = (
-        other.two_hand[0], other.pick[0], other.displacement[0])
+  def replace_row(self, i: int, other: "_Draws", first_step: int = 0) -> None:
+    """Row ``i``'s numbers of manipulations ``first_step..`` from ``other``'s row 0."""
+    j = first_step
+    self.two_hand[i, j:], self.pick[i, j:], self.displacement[i, j:] = (
+        other.two_hand[0, j:], other.pick[0, j:], other.displacement[0, j:])
 
 
 def outline_mask(vertices: np.ndarray, grid: int, width: float) -> np.ndarray:
@@ -245,17 +248,14 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
     import tqdm  # pylint: disable=g-import-not-at-top
     start_seq = writer.chunk_slice(writer.chunks_done).start if writer.chunks_done < writer.num_chunks else n
     bar = tqdm.tqdm(total=n, initial=start_seq, unit="seq", desc="generate", smoothing=0.1)
-  world_steps = 0
+  counts = {"world_steps": 0}
   rejections = {"reasons": dict.fromkeys(backends.DIVERGENCE_REASONS, 0),
                 "at_step": [0] * g.length}
   try:
     for first in range(writer.chunks_done, writer.num_chunks, pool_chunks):
       chunks = list(range(first, min(first + pool_chunks, writer.num_chunks)))
-      out, steps = _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size,
-                                  rejections)
-      world_steps += steps
-      for c, (verts, acts, hands, rejected) in zip(chunks, out):
-        writer.write_chunk(c, verts, acts, hands, rejected)
+      def emit(k, verts, acts, hands, rejected, chunks=chunks):
+        writer.write_chunk(chunks[k], verts, acts, hands, rejected)
         summary["generated"] += len(acts)
         if bar is not None:
           bar.update(len(acts))
@@ -265,14 +265,21 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
           extra = {"why": why} if why else {}
           if hasattr(simulator, "epa_horizon_worlds"):
             extra["epa_worlds"] = int(simulator.epa_horizon_worlds)
-          bar.set_postfix(world_steps_per_s=f"{world_steps / (time.perf_counter() - t0):.0f}",
-                          rejected=sum(writer.rejected), **extra)
+          if getattr(simulator, "slot_steps", 0):  # MJX: share of slot-steps in use
+            extra["busy"] = f"{counts['world_steps'] / simulator.slot_steps:.0%}"
+          rate = counts["world_steps"] / (time.perf_counter() - t0)
+          bar.set_postfix(world_steps_per_s=f"{rate:.0f}", rejected=sum(writer.rejected),
+                          **extra)
         if stop_after_chunks is not None and writer.chunks_done >= stop_after_chunks:
           raise StopGeneration(f"stopped after {writer.chunks_done} chunks (test hook)")
+
+      _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, rejections,
+                     emit, counts)
   finally:
     if bar is not None:
       bar.close()
   wall = time.perf_counter() - t0
+  world_steps = counts["world_steps"]
   stats = {"generation": {"wall_s": wall, "world_steps": world_steps,
                           "world_steps_per_s": world_steps / max(wall, 1e-9),
                           "batch_size": batch_size, "resumed": summary["generated"] < n,
@@ -282,6 +289,10 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
   if getattr(simulator, "max_peak_usage", None):
     # The largest per-batch demand of the MJX buffers: what to size them from next time.
     stats["generation"]["mjx_peak_usage"] = simulator.max_peak_usage
+  if getattr(simulator, "slot_steps", 0):
+    # MJX: slot-steps stepped (busy or idle) and the share of them in use.
+    stats["generation"]["mjx_slot_steps"] = int(simulator.slot_steps)
+    stats["generation"]["mjx_busy_fraction"] = world_steps / simulator.slot_steps
   if hasattr(simulator, "epa_horizon_worlds"):
     # Simulated worlds (kept or not) in which EPA dropped a contact (backends.py).
     stats["generation"]["mjx_epa_horizon_worlds"] = int(simulator.epa_horizon_worlds)
@@ -293,11 +304,22 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
   return summary
 
 
-def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, rejections):
-  """Simulates the sequences of ``chunks`` together; returns per-chunk arrays.
+def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, rejections,
+                   emit, counts):
+  """Simulates the sequences of ``chunks`` together.
 
-  Each rejection is added to ``rejections`` (``reasons``: counts per divergence
-  reason; ``at_step``: counts per manipulation index), in place.
+  Every sequence advances on its own: its next manipulation is ready as soon as the
+  previous one is done, so a simulator with ``stream`` (MJX) keeps its slots busy
+  across manipulation rounds and redraws; other simulators get everything ready at
+  once (``simulate_grouped``), repeatedly. Results do not depend on the order (each
+  manipulation is simulated alone), and neither do the random numbers (see the module
+  doc), so the dataset is the same either way.
+
+  Calls ``emit(k, vertices, actions, hands, rejected)`` for each chunk ``chunks[k]``,
+  in order, as soon as it and the chunks before it are done. Each rejection is added
+  to ``rejections`` (``reasons``: counts per divergence reason; ``at_step``: counts per
+  manipulation index), and the world-steps simulated to ``counts["world_steps"]``, in
+  place.
   """
   l = g.length
   sizes = [writer.chunk_slice(c).stop - writer.chunk_slice(c).start for c in chunks]
@@ -305,62 +327,96 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, r
   owner = np.concatenate([np.full(s, k) for k, s in enumerate(sizes)])  # pool row -> chunk
   local = np.concatenate([np.arange(s) for s in sizes])
   total = len(owner)
+  bounds = np.concatenate([[0], np.cumsum(sizes)])
   verts = np.zeros((total, l + 1, sim_config.num_vertices, 3), np.float32)
-  acts = np.zeros((total, l, 6), np.float32)
+  verts[:, 0] = flat
+  cur = np.repeat(flat[None].astype(np.float64), total, axis=0)  # each one's state, float64
+  acts = np.zeros((total, l, 6))  # float64 until written, as simulated
   hands = np.zeros((total, l), np.int32)
-  attempts = np.zeros(total, np.int64)
+  step = np.zeros(total, np.int64)  # the manipulation each sequence is at
+  attempts = np.zeros(total, np.int64)  # redraws so far
+  fails_here = np.zeros(total, np.int64)  # failures in a row at ``step``
   rejected = np.zeros(len(chunks), np.int64)
-  world_steps = 0
-  pending = np.arange(total)
-  while pending.size:
-    state = np.broadcast_to(flat, (pending.size, *flat.shape)).copy()
-    verts[pending, 0] = state
-    alive = np.ones(pending.size, bool)
-    for j in range(l):
-      rows = pending[alive]
-      if not rows.size:
-        break
-      a = np.zeros((rows.size, 6))
-      h = np.zeros(rows.size, np.int32)
-      # Sequences of one chunk share a draw table; map pool rows to (chunk, local).
-      for k in np.unique(owner[rows]):
-        sel = owner[rows] == k
-        a[sel], h[sel] = _actions(state[alive][sel], draws[k], local[rows[sel]], j,
-                                  sim_config, g)
-      res = simulate_grouped(simulator, state[alive], a, batch_size)
-      world_steps += int(res.world_steps.sum())
-      nxt = backends.shift_to_next_frame(res.vertices, a, res.grasped)
-      ok = ~res.diverged
-      if not ok.all():
-        bad = ~ok
-        why = backends.divergence_reasons(sim_config, res.vertices[bad], res.max_speed[bad],
-                                          res.failed[bad], res.overflow[bad])
-        for name, flags in why.items():
-          rejections["reasons"][name] += int(flags.sum())
-        rejections["at_step"][j] += int(bad.sum())
-      acts[rows, j] = a
-      hands[rows, j] = h
-      verts[rows, j + 1] = nxt
-      idx = np.nonzero(alive)[0]
-      state[idx] = nxt
-      alive[idx[~ok]] = False
-    failed = pending[~alive]
-    for row in failed:
-      k, i = owner[row], local[row]
-      rejected[k] += 1
-      attempts[row] += 1
-      if attempts[row] >= g.max_attempts:
-        seen = {name: n for name, n in rejections["reasons"].items() if n}
-        raise RuntimeError(
-            f"sequence {i} of chunk {chunks[k]} diverged {g.max_attempts} times; the "
-            f"SimConfig is unstable (try a smaller timestep or more solver iterations; "
-            f"for 'not_at_rest', more settle_frames or a larger rest_speed). Rejections "
-            f"so far by reason: {seen}")
-      redraw = _Draws(rng.numpy_rng(g.seed, "data", chunks[k], int(i), int(attempts[row])), 1, g)
-      draws[k].replace_row(i, redraw)
-    pending = failed
-  out = []
-  for k in range(len(chunks)):
-    sel = owner == k
-    out.append((verts[sel], acts[sel], hands[sel], int(rejected[k])))
-  return out, world_steps
+  left = np.array(sizes)  # unfinished sequences per chunk
+  emitted = [0]  # chunks handed to ``emit``
+  ready = list(range(total))  # a heap of pool rows: earlier chunks go first
+  heapq.heapify(ready)
+
+  def pull(k):
+    rows = np.array([heapq.heappop(ready) for _ in range(min(k, len(ready)))], np.int64)
+    if not rows.size:
+      return []
+    a = np.zeros((rows.size, 6))
+    h = np.zeros(rows.size, np.int32)
+    # Sequences of one chunk share a draw table; map pool rows to (chunk, local).
+    for kk, j in {(int(owner[r]), int(step[r])) for r in rows}:
+      sel = (owner[rows] == kk) & (step[rows] == j)
+      a[sel], h[sel] = _actions(cur[rows[sel]], draws[kk], local[rows[sel]], j, sim_config, g)
+    acts[rows, step[rows]] = a
+    hands[rows, step[rows]] = h
+    return [(int(r), cur[r], a[i]) for i, r in enumerate(rows)]
+
+  def redraw(row):
+    kk, i = owner[row], local[row]
+    rejected[kk] += 1
+    attempts[row] += 1
+    fails_here[row] += 1
+    if attempts[row] >= g.max_attempts:
+      seen = {name: n for name, n in rejections["reasons"].items() if n}
+      raise RuntimeError(
+          f"sequence {i} of chunk {chunks[kk]} diverged {g.max_attempts} times; the "
+          f"SimConfig is unstable (try a smaller timestep or more solver iterations; "
+          f"for 'not_at_rest', more settle_frames or a larger rest_speed). Rejections "
+          f"so far by reason: {seen}")
+    new = _Draws(rng.numpy_rng(g.seed, "data", chunks[kk], int(i), int(attempts[row])), 1, g)
+    if g.redraw == "manipulation" and fails_here[row] < g.step_redraws:
+      draws[kk].replace_row(i, new, first_step=int(step[row]))
+    else:  # a new sequence from the flat cloth
+      draws[kk].replace_row(i, new)
+      step[row] = 0
+      fails_here[row] = 0
+      cur[row] = flat
+
+  def push(rows, res):
+    rows = np.asarray(rows, np.int64)
+    counts["world_steps"] += int(res.world_steps.sum())
+    nxt = backends.shift_to_next_frame(res.vertices, acts[rows, step[rows]], res.grasped)
+    bad = res.diverged
+    if bad.any():
+      why = backends.divergence_reasons(sim_config, res.vertices[bad], res.max_speed[bad],
+                                        res.failed[bad], res.overflow[bad])
+      for name, flags in why.items():
+        rejections["reasons"][name] += int(flags.sum())
+      for j in step[rows[bad]]:
+        rejections["at_step"][int(j)] += 1
+    for i, row in enumerate(rows):
+      if bad[i]:
+        redraw(row)
+        heapq.heappush(ready, int(row))
+        continue
+      verts[row, step[row] + 1] = nxt[i]
+      cur[row] = nxt[i]
+      step[row] += 1
+      fails_here[row] = 0
+      if step[row] < l:
+        heapq.heappush(ready, int(row))
+      else:
+        left[owner[row]] -= 1
+    while emitted[0] < len(chunks) and left[emitted[0]] == 0:
+      kk = emitted[0]
+      sel = slice(bounds[kk], bounds[kk + 1])
+      emit(kk, verts[sel], acts[sel].astype(np.float32), hands[sel], int(rejected[kk]))
+      emitted[0] += 1
+
+  if hasattr(simulator, "stream"):
+    simulator.stream(pull, push)
+    _record_peaks(simulator)
+  else:
+    while ready:
+      items = pull(len(ready))
+      keys = [it[0] for it in items]
+      res = simulate_grouped(simulator, np.stack([it[1] for it in items]),
+                             np.stack([it[2] for it in items]), batch_size)
+      push(keys, res)
+  if emitted[0] != len(chunks):
+    raise AssertionError(f"{len(chunks) - emitted[0]} chunks left unfinished")
