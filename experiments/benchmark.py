@@ -216,6 +216,8 @@ _SEEDS = flags.DEFINE_list("seeds", ["1"], "train: seeds trained side by side on
                             "first device (emdjax.train.multi; 1 = trainer.train's step)")
 _CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts: "
                                 "ModelConfig.conv_impl values to time")
+_COMPUTE_DTYPE = flags.DEFINE_list("compute_dtype", ["float32"], "train/train_parts/plan: "
+                                   "ModelConfig.compute_dtype values to time")
 _PAPER_STEPS = 1_250_000
 
 
@@ -265,9 +267,10 @@ def train_task() -> list[dict]:
     key = jax.random.key(_SEED.value)
     first_s, times_s = _timed(lambda r: sample(jax.random.fold_in(key, r), split, vc, ac),
                               max(_REPEATS.value, 20))
-    for k, impl, seeds in itertools.product(map(int, _STEPS_PER_CALL.value),
-                                            _CONV_IMPL.value, map(int, _SEEDS.value)):
-      mc = dataclasses.replace(e.model, conv_impl=impl)
+    for k, impl, seeds, cd in itertools.product(map(int, _STEPS_PER_CALL.value),
+                                                _CONV_IMPL.value, map(int, _SEEDS.value),
+                                                _COMPUTE_DTYPE.value):
+      mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       sample_fn = lambda d, kk: augment.sample_batch(kk, d, vc, ac)
       if seeds == 1:
         run = trainer.make_train_steps(mc, e.train, sample_fn, k)
@@ -297,7 +300,8 @@ def train_task() -> list[dict]:
       first, times = _timed(call, _REPEATS.value)
       per_step = float(np.median(times)) / k
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
-             "steps_per_call": k, "conv_impl": impl, "seeds": seeds, "first_call_s": first,
+             "steps_per_call": k, "conv_impl": impl, "compute_dtype": cd, "seeds": seeds,
+             "first_call_s": first,
              "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": _PAPER_STEPS * per_step / 60,
              "sample_batch_ms": 1e3 * float(np.median(times_s)),
@@ -328,7 +332,8 @@ def _per_call_ms(fn, args, k: int, repeats: int) -> float:
 
 def train_parts_task() -> list[dict]:
   """Where a C4 training step's time goes: each module's forward + backward (f32 and
-  bf16), the sampler, the whole gradient computation, and whole steps per unroll."""
+  bf16), the sampler, the whole gradient computation, and whole steps per unroll; per
+  conv_impl and compute_dtype."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
   from emdjax import configs, rng  # pylint: disable=g-import-not-at-top
@@ -361,8 +366,8 @@ def train_parts_task() -> list[dict]:
   vg = lambda f: jax.grad(lambda *a: jnp.sum(f(*a)), argnums=(0, 1))
   names = losses.loss_names(e.train)
   # Whole steps first (they decide the training settings), then the parts.
-  for impl, unroll in itertools.product(_CONV_IMPL.value, (1, 4)):
-    mc = dataclasses.replace(e.model, conv_impl=impl)
+  for impl, cd, unroll in itertools.product(_CONV_IMPL.value, _COMPUTE_DTYPE.value, (1, 4)):
+    mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
     tc = dataclasses.replace(e.train, scan_unroll=unroll)
     run = trainer.make_train_steps(mc, tc, lambda d, kk: augment.sample_batch(kk, d, vc, ac),
                                    200)
@@ -374,16 +379,18 @@ def train_parts_task() -> list[dict]:
 
     first, times = _timed(call, reps)
     add("train step (sampling + grads + update)", 1e3 * float(np.median(times)) / 200,
-        scan_unroll=unroll, conv_impl=impl, first_call_s=first)
-  for impl in _CONV_IMPL.value:
-    mc = dataclasses.replace(e.model, conv_impl=impl)
+        scan_unroll=unroll, conv_impl=impl, compute_dtype=cd, first_call_s=first)
+  for impl, cd in itertools.product(_CONV_IMPL.value, _COMPUTE_DTYPE.value):
+    mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
     enc = lambda p, s, mc=mc: jax.vmap(emd.encode, (None, 0, None))(p, s, mc)
     man = lambda p, c, a, mc=mc: jax.vmap(emd.manipulate, (None, 0, 0, None))(p, c, a, mc)
     c = enc(params, batch.s_before)
-    for dtype in (jnp.float32, jnp.bfloat16):
+    # dtype: of every array (parameters and inputs cast: all of it runs in bfloat16);
+    # compute_dtype: the model's own path (float32 arrays, bfloat16 product operands).
+    for dtype in (jnp.float32, jnp.bfloat16) if cd == "float32" else (jnp.float32,):
       cast = lambda t, dtype=dtype: jax.tree.map(lambda x: x.astype(dtype), t)
       p, sb, cc, act = cast(params), cast(batch.s_before), cast(c), cast(batch.action)
-      tag = {"dtype": jnp.dtype(dtype).name, "conv_impl": impl}
+      tag = {"dtype": jnp.dtype(dtype).name, "compute_dtype": cd, "conv_impl": impl}
       add("encoder fwd", _per_call_ms(enc, (p, sb), k, reps), **tag)
       add("encoder fwd+bwd", _per_call_ms(vg(enc), (p, sb), k, reps), **tag)
       sb2 = jnp.concatenate([sb, sb])
@@ -396,7 +403,7 @@ def train_parts_task() -> list[dict]:
         add(f"decoder fwd+bwd ({mode})", _per_call_ms(vg(dm), (p, cc), k, reps), **tag)
     add("loss_grads (all losses)", _per_call_ms(
         lambda p, b, mc=mc: losses.loss_grads(p, b, mc, names)[1], (params, batch), k, reps),
-        conv_impl=impl)
+        conv_impl=impl, compute_dtype=cd)
   return rows
 
 
@@ -414,15 +421,16 @@ def plan_task() -> list[dict]:
     params = emd.init(rng.stream(_SEED.value, "init"), e.model)
   pc = dataclasses.replace(e.plan, mode=_MODE.value or e.plan.mode,
                            patience=_PATIENCE.value or e.plan.patience)
-  model = emd.make_model(e.model)
   gen = np.random.default_rng(_SEED.value)
   shape = tuple(e.model.voxel_shape)
   vox = lambda *b: (gen.uniform(size=b + shape) > 0.93).astype(np.float32)
   key = rng.stream(_SEED.value, "plan")
   rows = []
   base = pc
-  for n, grad_mode in itertools.product(map(int, _PLAN_LENGTHS.value), _GRAD_MODE.value):
+  for n, grad_mode, cd in itertools.product(map(int, _PLAN_LENGTHS.value), _GRAD_MODE.value,
+                                            _COMPUTE_DTYPE.value):
     pc = dataclasses.replace(base, grad_mode=grad_mode)
+    model = emd.make_model(dataclasses.replace(e.model, compute_dtype=cd))
     flops = planner.plan_flops(e.model, n, pc)
     start, goal = jax.device_put(vox()), jax.device_put(vox())
     first, times = _timed(lambda r: planner.plan(model, params, start, goal, n,
@@ -431,7 +439,7 @@ def plan_task() -> list[dict]:
     iters = int(planner.plan(model, params, start, goal, n, key, pc).iterations)
     lat = float(np.median(times))
     rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "grad_mode": grad_mode,
-                 "n": n, "tasks": 1,
+                 "compute_dtype": cd, "n": n, "tasks": 1,
                  "first_call_s": first, "latency_ms": 1e3 * lat,
                  "latency_std_ms": 1e3 * float(np.std(times)), "iterations": iters,
                  "gflop_per_plan_max": flops.max_total / 1e9,
@@ -445,7 +453,7 @@ def plan_task() -> list[dict]:
           pc).plan, _REPEATS.value)
       wall = float(np.median(times))
       rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode,
-                   "grad_mode": grad_mode, "n": n,
+                   "grad_mode": grad_mode, "compute_dtype": cd, "n": n,
                    "tasks": b, "first_call_s": first, "plans_per_s": b / wall,
                    "gflop_per_plan_max": flops.max_total / 1e9,
                    "achieved_tflops": b * flops.max_total / wall / 1e12,

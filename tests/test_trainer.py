@@ -175,3 +175,17 @@ def test_scan_unroll_gives_the_same_numbers(tmp_path):
   pa, _ = checkpoint.load_params(str(tmp_path / "a"), "last")
   pb, _ = checkpoint.load_params(str(tmp_path / "b"), "last")
   jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=1e-6), pa, pb)
+
+
+def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():
+  # A checkpoint written before ModelConfig.compute_dtype existed was made with the
+  # default (float32): resuming it with the default is fine, with bfloat16 it is not.
+  e = configs.experiment("C4")
+  current = trainer.config_dict(e)
+  stored = trainer.config_dict(e)
+  del stored["model"]["compute_dtype"]
+  trainer.check_resumable(stored, current, "wd")
+  bf16 = trainer.config_dict(dataclasses.replace(
+      e, model=dataclasses.replace(e.model, compute_dtype="bfloat16")))
+  with pytest.raises(ValueError, match="model.compute_dtype: checkpoint 'float32'"):
+    trainer.check_resumable(stored, bf16, "wd")

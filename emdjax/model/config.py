@@ -8,6 +8,7 @@ from emdjax import _validate as v
 
 
 CONV_IMPLS = ("auto", "xla", "gemm")  # ModelConfig.conv_impl values (layers.resolve_impl)
+COMPUTE_DTYPES = ("float32", "bfloat16")  # ModelConfig.compute_dtype values (layers.cast_inputs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +41,11 @@ class ModelConfig:
   # measured faster one for the platform, layers.AUTO_IMPL). Same parameters and the
   # same function up to float rounding; only speed differs (experiments/benchmark.py).
   conv_impl: str = "auto"
+  # Operand dtype of E's and D's convolutions and M's matrix products: "float32" (the
+  # numbers of the paper's model) or "bfloat16" (operands rounded to bfloat16,
+  # products accumulated and returned in float32; parameters, activations, losses and
+  # gradients stay float32, so the parameter tree and checkpoints are the same).
+  compute_dtype: str = "float32"
 
   def __post_init__(self):
     if not isinstance(self.features, tuple) or not self.features or not all(
@@ -57,6 +63,7 @@ class ModelConfig:
     v.one_of(self, "upsample", ("transpose", "resize"))
     v.one_of(self, "decoder_output", ("tanh", "clip"))
     v.one_of(self, "conv_impl", CONV_IMPLS)
+    v.one_of(self, "compute_dtype", COMPUTE_DTYPES)
 
   @property
   def latent_size(self) -> int:

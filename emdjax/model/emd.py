@@ -45,7 +45,8 @@ class Encoder(nn.Module):
     cfg = self.config
     for layer, features in enumerate(cfg.features):
       x = jnp.tanh(layers.PeriodicConv(features, layers.encoder_strides(layer), cfg.conv_init,
-                                       cfg.conv_impl, name=f"conv_{layer}")(x))
+                                       cfg.conv_impl, cfg.compute_dtype,
+                                       name=f"conv_{layer}")(x))
     return x.reshape(x.shape[0], -1)
 
 
@@ -63,7 +64,7 @@ class Decoder(nn.Module):
     out_features = tuple(reversed(cfg.features[:-1])) + (1,)
     for layer, features in enumerate(out_features):
       x = layers.PeriodicUpConv(features, shapes[n - 1 - layer], cfg.upsample, cfg.conv_init,
-                                cfg.conv_impl, name=f"upconv_{layer}")(x)
+                                cfg.conv_impl, cfg.compute_dtype, name=f"upconv_{layer}")(x)
       if layer < n - 1 or cfg.decoder_output == "tanh":
         x = jnp.tanh(x)
       else:
@@ -95,7 +96,9 @@ class Manipulator(nn.Module):
   ``action_k`` (kernel from the action, no bias), and computes both products as one
   matmul of ``[blue | green | action]`` with the stacked kernels: one GEMM per layer
   instead of two (and one instead of two in the backward pass), which is what bounds
-  the planner's latency (BUILD_NOTES.md, Appendix D).
+  the planner's latency (BUILD_NOTES.md, Appendix D). The matmul's operands are in
+  ``config.compute_dtype`` (``layers.cast_inputs``); its output and M's state are
+  float32 either way.
   """
 
   config: ModelConfig
@@ -115,7 +118,8 @@ class Manipulator(nn.Module):
                                 name=f"action_{k}")(action.shape[-1])
         inputs = jnp.concatenate([inputs, action.astype(inputs.dtype)], axis=-1)
         kernel = jnp.concatenate([kernel, k_act], axis=0)
-      a = jnp.tanh(inputs @ kernel + bias)
+      (inputs, kernel), acc = layers.cast_inputs(cfg.compute_dtype, inputs, kernel)
+      a = jnp.tanh(jnp.matmul(inputs, kernel, preferred_element_type=acc) + bias)
       blue = blue + a[..., :size] if cfg.residual else a[..., :size]
       green = a[..., size:]
     return blue

@@ -12,14 +12,14 @@ not periodic (the table is below, free space above), so it is zero-padded.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from emdjax.model.config import CONV_IMPLS
+from emdjax.model.config import COMPUTE_DTYPES, CONV_IMPLS
 
 _DIMS = ("NDHWC", "DHWIO", "NDHWC")
 KERNEL = 3  # Table 1: 3x3x3 in every layer of E and D
@@ -62,6 +62,28 @@ def discretize(x: jax.typing.ArrayLike, resolution: int) -> jax.Array:
   return x + jax.lax.stop_gradient(jnp.round(resolution * x) / resolution - x)
 
 
+def cast_inputs(compute_dtype: str, *operands: jax.Array) -> tuple[tuple[jax.Array, ...], Any]:
+  """The operands of one matrix product or convolution in ``compute_dtype``, and the
+  ``preferred_element_type`` to give that product (``ModelConfig.compute_dtype``).
+
+  ``"float32"``: the operands unchanged and ``None``, so no op is added and the model
+  computes exactly what it computed before ``compute_dtype`` existed (float64 under
+  x64 too). ``"bfloat16"``: the operands cast to bfloat16 and ``jnp.float32``, so the
+  product accumulates and returns float32: what follows (bias, tanh, discretization,
+  losses) stays float32, and gradients reach the float32 parameters through the cast
+  (rounded to bfloat16 on the way; JAX runs the backward products on the float32
+  cotangent with the bfloat16 operands upcast).
+
+  Returns:
+    ``(operands, preferred_element_type)``.
+  """
+  if compute_dtype not in COMPUTE_DTYPES:
+    raise ValueError(f"compute_dtype must be one of {COMPUTE_DTYPES}, got {compute_dtype!r}")
+  if compute_dtype == "float32":
+    return operands, None
+  return tuple(jnp.asarray(x).astype(compute_dtype) for x in operands), jnp.float32
+
+
 def conv_output_shape(shape: Sequence[int], strides: Sequence[int]) -> tuple[int, ...]:
   """Spatial shape after a width-1-padded 3x3x3 convolution: ``ceil(n / stride)``."""
   return tuple(-(-n // s) for n, s in zip(shape, strides))
@@ -85,11 +107,13 @@ class PeriodicConv(nn.Module):
   strides: tuple[int, int, int] = (1, 1, 1)
   init_scale: float = 0.05
   impl: str = "xla"  # "xla": lax.conv_general_dilated; "gemm": conv_gemm; "auto"
+  compute_dtype: str = "float32"  # operands of the convolution (cast_inputs)
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     kernel, bias = _kernel_and_bias(self, x.shape[-1])
-    return _periodic_conv(x, kernel, self.strides, resolve_impl(self.impl)) + bias
+    return _periodic_conv(x, kernel, self.strides, resolve_impl(self.impl),
+                          self.compute_dtype) + bias
 
 
 class PeriodicUpConv(nn.Module):
@@ -111,6 +135,7 @@ class PeriodicUpConv(nn.Module):
   mode: str = "transpose"
   init_scale: float = 0.05
   impl: str = "xla"  # "xla": lax.conv_general_dilated; "gemm": up_conv_gemm; "auto"
+  compute_dtype: str = "float32"  # operands of the convolution (cast_inputs)
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
@@ -120,20 +145,21 @@ class PeriodicUpConv(nn.Module):
     if self.mode == "resize" or factors == (1, 1, 1):
       for axis, f in enumerate(factors):
         x = jnp.repeat(x, f, axis=axis + 1)
-      y = _periodic_conv(x, kernel, (1, 1, 1), impl)
+      y = _periodic_conv(x, kernel, (1, 1, 1), impl, self.compute_dtype)
     elif self.mode == "transpose" and impl == "gemm":
-      y = up_conv_gemm(x, kernel, factors)
+      y = up_conv_gemm(x, kernel, factors, self.compute_dtype)
     elif self.mode == "transpose":
       # Factor f turns n voxels into f (n - 1) + 1 dilated entries; f n outputs of a
       # VALID 3-kernel need f n + 2. z: zero pad (1, f), as a 'SAME' transposed
       # convolution. x, y with f > 1: append the first voxel (wrap) before dilation,
       # then pad (1, 0): the low border is the wrapped trailing zero. x, y with f = 1:
       # the ordinary wrapped border.
+      (x, kernel), acc = cast_inputs(self.compute_dtype, x, kernel)
       wrap = [(0, 0)] + [(0, 1) if f > 1 else (1, 1) for f in factors[:2]] + [(0, 0)] * 2
       x = jnp.pad(x, wrap, mode="wrap")
       pads = [(1, 0) if f > 1 else (0, 0) for f in factors[:2]] + [(1, factors[2])]
       y = jax.lax.conv_general_dilated(x, kernel, (1, 1, 1), pads, lhs_dilation=factors,
-                                       dimension_numbers=_DIMS)
+                                       dimension_numbers=_DIMS, preferred_element_type=acc)
     else:
       raise ValueError(f"PeriodicUpConv.mode must be 'transpose' or 'resize', got {self.mode!r}")
     y = y[:, :self.out_shape[0], :self.out_shape[1], :self.out_shape[2]]
@@ -155,16 +181,18 @@ def resolve_impl(impl: str) -> str:
   return AUTO_IMPL.get(jax.default_backend(), "xla") if impl == "auto" else impl
 
 
-def _periodic_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
-                   impl: str) -> jax.Array:
+def _periodic_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int], impl: str,
+                   compute_dtype: str = "float32") -> jax.Array:
   """The 3x3x3 convolution of ``PeriodicConv`` (no bias) by a resolved ``impl``."""
   if impl == "gemm":
-    return conv_gemm(x, kernel, strides)
+    return conv_gemm(x, kernel, strides, compute_dtype)
+  (x, kernel), acc = cast_inputs(compute_dtype, x, kernel)
   return jax.lax.conv_general_dilated(periodic_pad(x), kernel, strides, "VALID",
-                                      dimension_numbers=_DIMS)
+                                      dimension_numbers=_DIMS, preferred_element_type=acc)
 
 
-def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int]) -> jax.Array:
+def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
+              compute_dtype: str = "float32") -> jax.Array:
   """``PeriodicConv``'s convolution as one matrix product (im2col).
 
   The periodically padded map is unfolded one axis at a time: the 3 taps along an
@@ -177,11 +205,13 @@ def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int]) -> jax.Ar
     x: [N, X, Y, Z, C_in].
     kernel: [3, 3, 3, C_in, F] (``DHWIO``, taps in cross-correlation order).
     strides: per spatial axis.
+    compute_dtype: operand dtype (``cast_inputs``); the unfolding runs in it too.
 
   Returns:
     [N, ceil(X/sx), ceil(Y/sy), ceil(Z/sz), F], equal to the ``"xla"`` convolution up
     to float rounding.
   """
+  (x, kernel), acc = cast_inputs(compute_dtype, x, kernel)
   out = conv_output_shape(x.shape[1:4], strides)
   cols = periodic_pad(x)
   for axis, (s, o) in enumerate(zip(strides, out)):
@@ -193,7 +223,7 @@ def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int]) -> jax.Ar
     cols = jnp.concatenate(taps, axis=-1)  # channels [tap of this axis, earlier ones]
   # Channels are ordered [kz, ky, kx, C_in].
   w = kernel.transpose(2, 1, 0, 3, 4).reshape(-1, kernel.shape[-1])
-  return jnp.einsum("nxyzk,kf->nxyzf", cols, w)
+  return jnp.einsum("nxyzk,kf->nxyzf", cols, w, preferred_element_type=acc)
 
 
 def _phase_taps(factor: int) -> list[list[tuple[int, int]]]:
@@ -233,7 +263,8 @@ def _shifted(x: jax.Array, axis: int, d: int) -> jax.Array:
   return jax.lax.slice_in_dim(jnp.pad(x, pad), max(d, 0), max(d, 0) + n, axis=axis + 1)
 
 
-def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int]) -> jax.Array:
+def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int],
+                 compute_dtype: str = "float32") -> jax.Array:
   """``PeriodicUpConv``'s transposed convolution as one GEMM.
 
   Output voxel ``f i + p`` of a transposed convolution reads the input only at a few
@@ -249,18 +280,20 @@ def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int]) -> jax
     x: [N, X, Y, Z, C_in].
     kernel: [3, 3, 3, C_in, F].
     factors: up-sampling factor per spatial axis.
+    compute_dtype: operand dtype (``cast_inputs``); the unfolding runs in it too.
   """
   n, sx, sy, sz, _ = x.shape
   feats = kernel.shape[-1]
   tables = [_axis_table(f) for f in factors]
-  cols = x
-  for axis, (shifts, _) in enumerate(tables):
-    cols = jnp.concatenate([_shifted(cols, axis, d) for d in shifts], axis=-1)
   # Columns are ordered [shift z, shift y, shift x, C_in]; outputs [px, py, pz, F].
   (_, tx), (_, ty), (_, tz) = tables
   w = jnp.einsum("api,bqj,crk,ijkCF->cbaCpqrF", tx, ty, tz, kernel)
   w = w.reshape(-1, int(np.prod(factors)) * feats)
-  y = jnp.einsum("nxyzk,kf->nxyzf", cols, w).reshape(n, sx, sy, sz, *factors, feats)
+  (cols, w), acc = cast_inputs(compute_dtype, x, w)  # w's entries: kernel taps or 0
+  for axis, (shifts, _) in enumerate(tables):
+    cols = jnp.concatenate([_shifted(cols, axis, d) for d in shifts], axis=-1)
+  y = jnp.einsum("nxyzk,kf->nxyzf", cols, w, preferred_element_type=acc)
+  y = y.reshape(n, sx, sy, sz, *factors, feats)
   y = y.transpose(0, 1, 4, 2, 5, 3, 6, 7)
   return y.reshape(n, factors[0] * sx, factors[1] * sy, factors[2] * sz, feats)
 

@@ -178,10 +178,19 @@ def config_dict(experiment: "Experiment") -> dict[str, Any]:
 
 
 def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: str) -> None:
-  """Raises ValueError listing configuration differences that change the numbers."""
+  """Raises ValueError listing configuration differences that change the numbers.
+
+  A field the stored configuration lacks (added to the code after the checkpoint was
+  written) counts as its default value, which is what the checkpoint was made with.
+  """
+  from emdjax.data.config import VoxelConfig  # pylint: disable=g-import-not-at-top
+  defaults = {name: json.loads(json.dumps(dataclasses.asdict(cls())))
+              for name, cls in (("model", ModelConfig), ("train", TrainConfig),
+                                ("voxel", VoxelConfig))}
   diffs = []
   for section in ("model", "train", "voxel"):
     a, b = stored.get(section, {}), current[section]
+    a = {**{k: v for k, v in defaults[section].items() if k not in a}, **a} if a else a
     for key in sorted(set(a) | set(b)):
       if (section == "train" and key in RESUMABLE_FIELDS or
           section == "model" and key in RESUMABLE_MODEL_FIELDS):
