@@ -24,7 +24,7 @@ import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 from emdjax import configs  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.model.config import CONV_IMPLS  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.model.config import COMPUTE_DTYPES, CONV_IMPLS  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.train import trainer  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 _CONFIG = flags.DEFINE_string("config", "C4", "paper configuration: C0..C7 or C4-occ")
@@ -47,6 +47,9 @@ _VOXEL_SHAPE = flags.DEFINE_list("voxel_shape", None, "voxel grid X,Y,Z (model a
 _PROGRESS = flags.DEFINE_boolean("progress", True, "show a progress bar")
 _CONV_IMPL = flags.DEFINE_enum("conv_impl", None, list(CONV_IMPLS),
                                "how E's and D's convolutions run (speed only; default: auto)")
+_COMPUTE_DTYPE = flags.DEFINE_enum("compute_dtype", None, list(COMPUTE_DTYPES),
+                                   "operand dtype of E/D/M products (default float32; "
+                                   "bfloat16 changes the numbers)")
 _UNROLL = flags.DEFINE_integer("scan_unroll", None, "lax.scan unroll of a call's steps")
 _TIME_LIMIT = flags.DEFINE_float("time_limit_s", None, "stop cleanly (validate, checkpoint) "
                                  "after this many seconds; rerun to resume")
@@ -61,7 +64,7 @@ def build_experiment(name: str):
   e = configs.experiment(name)
   shape = tuple(int(s) for s in _VOXEL_SHAPE.value) if _VOXEL_SHAPE.value else None
   model = _replace(e.model, m_layers=_M_LAYERS.value, voxel_shape=shape,
-                   conv_impl=_CONV_IMPL.value,
+                   conv_impl=_CONV_IMPL.value, compute_dtype=_COMPUTE_DTYPE.value,
                    features=tuple(int(f) for f in _FEATURES.value) if _FEATURES.value else None)
   train = _replace(e.train, num_steps=_NUM_STEPS.value, eval_every=_EVAL_EVERY.value,
                    log_every=_LOG_EVERY.value, checkpoint_every=_CKPT_EVERY.value,

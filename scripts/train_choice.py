@@ -3,6 +3,8 @@
 Usage: python3 scripts/train_choice.py LOG  ->  "--conv_impl=gemm --scan_unroll=1"
 LOG: the benchmark's stdout (one JSON object a line; other lines are skipped) or its
 --out JSON. Prints nothing when LOG has no whole-step rows. Used by gpu_pipeline.sh.
+Only float32 rows count: the flags it prints change speed, never the numbers, and a
+bfloat16 step (ModelConfig.compute_dtype) computes other numbers.
 """
 import json
 import sys
@@ -23,7 +25,8 @@ def rows(path):
 
 
 steps = [r for r in rows(sys.argv[1])
-         if str(r.get("part", "")).startswith("train step") and "conv_impl" in r]
+         if str(r.get("part", "")).startswith("train step") and "conv_impl" in r
+         and r.get("compute_dtype", "float32") == "float32"]
 if steps:
   best = min(steps, key=lambda r: r["ms"])
   print(f"--conv_impl={best['conv_impl']} --scan_unroll={best['scan_unroll']}")

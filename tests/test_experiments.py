@@ -141,6 +141,9 @@ def test_train_choice_picks_the_fastest_whole_step(tmp_path):
            "conv_impl": "xla", "scan_unroll": 1},
           {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 4.0,
            "conv_impl": "gemm", "scan_unroll": 4},
+          # faster, but bfloat16 changes the numbers: never chosen
+          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 2.0,
+           "conv_impl": "gemm", "scan_unroll": 1, "compute_dtype": "bfloat16"},
           {"task": "train_parts", "part": "encoder fwd", "ms": 0.01, "conv_impl": "xla"}]
   log.write_text("W1212 a warning line\n" + "\n".join(map(json.dumps, rows)) + "\n| table |\n")
   script = os.path.join(ROOT, "scripts", "train_choice.py")
@@ -148,7 +151,7 @@ def test_train_choice_picks_the_fastest_whole_step(tmp_path):
                                  text=True, check=True).stdout.strip()
   assert run(log) == "--conv_impl=gemm --scan_unroll=4"
   out = tmp_path / "parts.json"
-  out.write_text(json.dumps({"task": "train_parts", "rows": rows[:3]}))
+  out.write_text(json.dumps({"task": "train_parts", "rows": rows[:4]}))
   assert run(out) == "--conv_impl=gemm --scan_unroll=4"
   (tmp_path / "none.log").write_text("no rows yet\n")
   assert run(tmp_path / "none.log") == ""

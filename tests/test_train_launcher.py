@@ -55,3 +55,18 @@ def test_launcher_unknown_config(tmp_path):
   out = _run("--config=C9", f"--data={tmp_path}", f"--workdir={tmp_path / 'run'}")
   assert out.returncode != 0
   assert "unknown configuration 'C9'" in out.stderr
+
+
+def test_launcher_compute_dtype_is_recorded_and_refused_on_resume(tmp_path):
+  data = tmp_path / "data"
+  _tiny_dataset(data)
+  common = [f"--data={data}", f"--workdir={tmp_path / 'run'}", "--config=C4",
+            "--features=4,4,4,4,4,8", "--m_layers=3", "--voxel_shape=8,8,4",
+            "--eval_every=4", "--log_every=4", "--checkpoint_every=4", "--steps_per_call=4",
+            "--batch_size=4", "--noprogress", "--num_steps=4"]
+  first = _run(*common, "--compute_dtype=bfloat16")
+  assert first.returncode == 0, first.stderr[-3000:]
+  _, meta = checkpoint.load_params(str(tmp_path / "run"))
+  assert meta["config"]["model"]["compute_dtype"] == "bfloat16"
+  again = _run(*common[:-1], "--num_steps=8")  # float32 now: other numbers
+  assert again.returncode != 0 and "model.compute_dtype" in again.stderr
