@@ -49,6 +49,18 @@ if ls .gpudata/data.tgz.* >/dev/null 2>&1 && [ ! -e "$WORK/data" ]; then
     log "restored a carried dataset: $(tr -d ' \n' < "$WORK/data/progress.json" | cut -c1-40)"
 fi
 
+# Save the Warp kernel cache as soon as this run's first chunk is on disk (every kernel is
+# built by then), so a run cut off by the end of the device time still brings it home
+# (gpu_wait.sh EXPORT=warp); it is saved again after generation.
+save_warp() {
+  mkdir -p "$WORK/export/warp" && rm -f "$WORK/export/warp"/warp_cache.tgz.* &&
+    tar czf - -C ~/.cache warp 2>/dev/null | split -b 15M - "$WORK/export/warp/warp_cache.tgz."
+}
+chunks() { grep -o '"chunks_done": *[0-9]*' "$WORK/data/progress.json" 2>/dev/null |
+  grep -o '[0-9]*$' || echo 0; }
+c0=$(chunks)
+(while [ "$(chunks)" -le "$c0" ]; do [ -f "$WORK/DONE" ] && exit 0; sleep 10; done
+ save_warp && log "Warp cache saved early: $(du -sh "$WORK/export/warp" | cut -f1)") &
 log "generate: batch $BATCH"
 # GEN_POOL: chunks of 50 sequences simulated together; the default pools all of them
 # (MJX streams every sequence's manipulations through the refilled slots, and each chunk
@@ -62,8 +74,7 @@ for attempt in 1 2; do
   log "generate (attempt $attempt) rc=$rc $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
   [ $rc -eq 0 ] || [ "$(left)" -lt $((DEADLINE_S / 2)) ] && break
 done
-mkdir -p "$WORK/export/warp"
-tar czf - -C ~/.cache warp 2>/dev/null | split -b 15M - "$WORK/export/warp/warp_cache.tgz."
+save_warp
 log "Warp cache saved: $(du -sh "$WORK/export/warp" | cut -f1)"
 if [ $rc -ne 0 ]; then
   # No dataset: nothing below can run (the Warp cache above is still worth keeping).

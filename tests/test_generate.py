@@ -181,9 +181,8 @@ def test_divergence_reasons_name_each_cause():
                  "overflow": []}
 
 
-def test_rejections_are_counted_by_reason_and_step(tmp_path, monkeypatch):
-  """A world made to look still moving after manipulation 2 is redrawn; meta.json says
-  why and where."""
+def _flag_once(monkeypatch, call, world):
+  """Makes ``world`` of the ``call``-th simulator call look still moving (redrawn)."""
   real = generate.sharded.make_simulator
   calls = []
 
@@ -194,14 +193,20 @@ def test_rejections_are_counted_by_reason_and_step(tmp_path, monkeypatch):
     def simulate(self, vertices, actions):
       res = self.sim.simulate(vertices, actions)
       calls.append(len(actions))
-      if len(calls) == 2:  # the first pool's second manipulation
+      if len(calls) == call:
         speed, div = res.max_speed.copy(), res.diverged.copy()
-        speed[0], div[0] = 10 * self.config.rest_speed, True
+        speed[world], div[world] = 10 * self.config.rest_speed, True
         res = res._replace(max_speed=speed, diverged=div)
       return res
 
   monkeypatch.setattr(generate.sharded, "make_simulator",
                       lambda *a, **k: StillMoving(real(*a, **k)))
+
+
+def test_rejections_are_counted_by_reason_and_step(tmp_path, monkeypatch):
+  """A world made to look still moving after manipulation 2 is redrawn; meta.json says
+  why and where."""
+  _flag_once(monkeypatch, call=2, world=0)  # the first pool's second manipulation
   gen = dataclasses.replace(GEN, num_train=2, num_test=0, num_val=0)
   summary = generate.generate(str(tmp_path / "r"), SIM, gen, progress=False)
   assert summary["rejected"] == 1
@@ -257,28 +262,6 @@ def test_mjx_streamed_generation_equals_rounds(tmp_path, monkeypatch):
   a, b = _files(path), _files(rounds)
   np.testing.assert_array_equal(a["actions"], b["actions"])
   np.testing.assert_allclose(a["vertices"], b["vertices"], atol=1e-5)
-
-
-def _flag_once(monkeypatch, call, world):
-  """Makes ``world`` of the ``call``-th simulator call look still moving (redrawn)."""
-  real = generate.sharded.make_simulator
-  calls = []
-
-  class StillMoving:
-    def __init__(self, sim):
-      self.sim, self.config, self.backend = sim, sim.config, sim.backend
-
-    def simulate(self, vertices, actions):
-      res = self.sim.simulate(vertices, actions)
-      calls.append(len(actions))
-      if len(calls) == call:
-        speed, div = res.max_speed.copy(), res.diverged.copy()
-        speed[world], div[world] = 10 * self.config.rest_speed, True
-        res = res._replace(max_speed=speed, diverged=div)
-      return res
-
-  monkeypatch.setattr(generate.sharded, "make_simulator",
-                      lambda *a, **k: StillMoving(real(*a, **k)))
 
 
 @pytest.mark.parametrize("redraw", ["manipulation", "sequence"])

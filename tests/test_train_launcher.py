@@ -32,13 +32,18 @@ def _run(*args):
                         capture_output=True, text=True, cwd=ROOT, timeout=600)
 
 
-def test_launcher_trains_and_resumes(tmp_path):
+def _tiny_run_flags(tmp_path):
+  """A tiny dataset in ``tmp_path`` and the launcher flags of a tiny C4 run on it."""
   data = tmp_path / "data"
   _tiny_dataset(data)
-  common = [f"--data={data}", f"--workdir={tmp_path / 'run'}", "--config=C4",
-            "--features=4,4,4,4,4,8", "--m_layers=3", "--voxel_shape=8,8,4",
-            "--eval_every=4", "--log_every=4", "--checkpoint_every=4", "--steps_per_call=4",
-            "--batch_size=4", "--noprogress"]
+  return [f"--data={data}", f"--workdir={tmp_path / 'run'}", "--config=C4",
+          "--features=4,4,4,4,4,8", "--m_layers=3", "--voxel_shape=8,8,4",
+          "--eval_every=4", "--log_every=4", "--checkpoint_every=4", "--steps_per_call=4",
+          "--batch_size=4", "--noprogress"]
+
+
+def test_launcher_trains_and_resumes(tmp_path):
+  common = _tiny_run_flags(tmp_path)
   first = _run(*common, "--num_steps=4")
   assert first.returncode == 0, first.stderr[-3000:]
   second = _run(*common, "--num_steps=8")
@@ -58,12 +63,7 @@ def test_launcher_unknown_config(tmp_path):
 
 
 def test_launcher_compute_dtype_is_recorded_and_refused_on_resume(tmp_path):
-  data = tmp_path / "data"
-  _tiny_dataset(data)
-  common = [f"--data={data}", f"--workdir={tmp_path / 'run'}", "--config=C4",
-            "--features=4,4,4,4,4,8", "--m_layers=3", "--voxel_shape=8,8,4",
-            "--eval_every=4", "--log_every=4", "--checkpoint_every=4", "--steps_per_call=4",
-            "--batch_size=4", "--noprogress", "--num_steps=4"]
+  common = _tiny_run_flags(tmp_path) + ["--num_steps=4"]
   first = _run(*common, "--compute_dtype=bfloat16")
   assert first.returncode == 0, first.stderr[-3000:]
   _, meta = checkpoint.load_params(str(tmp_path / "run"))
