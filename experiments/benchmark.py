@@ -38,6 +38,8 @@ _GRID = flags.DEFINE_list("grid", ["21"], "grid sizes")
 _WORLDS = flags.DEFINE_list("worlds", ["2"], "worlds per batch")
 _STEPS = flags.DEFINE_integer("steps", 100, "physics steps per world (0: random manipulations)")
 _TIMESTEP = flags.DEFINE_float("timestep", SimConfig.timestep, "physics timestep, s")
+_REST = flags.DEFINE_float("rest_speed", SimConfig.rest_speed, "sim: the rest check's "
+                           "threshold, m/s (rows count the worlds above it as diverged)")
 _ITERS = flags.DEFINE_integer("solver_iterations", SimConfig.solver_iterations, "solver iterations")
 _LS = flags.DEFINE_integer("ls_iterations", SimConfig.ls_iterations, "line-search iterations")
 _REPEATS = flags.DEFINE_integer("repeats", 2, "timed calls after the first")
@@ -142,7 +144,8 @@ def sim_task() -> list[dict]:
     modes = [None]
   for grid, worlds, mode in itertools.product(map(int, _GRID.value),
                                               map(int, _WORLDS.value), modes):
-    config = SimConfig(grid=grid, timestep=_TIMESTEP.value, solver_iterations=_ITERS.value,
+    config = SimConfig(grid=grid, timestep=_TIMESTEP.value, rest_speed=_REST.value,
+                       solver_iterations=_ITERS.value,
                        ls_iterations=_LS.value,
                        settle_frames=0 if _STEPS.value > 0 else SimConfig.settle_frames)
     options = {}
@@ -181,7 +184,7 @@ def sim_task() -> list[dict]:
         "worlds": worlds, "slots": slots, "graph_mode": mode or "default",
         "start": (f"state {_START_STATE.value} of {_START_DATA.value}" if _START_DATA.value
                   else "flat"),
-        "timestep": config.timestep,
+        "timestep": config.timestep, "rest_speed": config.rest_speed,
         "solver_iterations": config.solver_iterations, "ls_iterations": config.ls_iterations,
         "steps_per_world": int(res.world_steps.max()), "world_steps": steps,
         "wall_s": wall, "world_steps_per_s": steps / wall,

@@ -162,7 +162,7 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   # C4 plans that stop after one stagnant iteration, in both gradient modes.
   out = tmp_path / "sim.json"
   _run("benchmark.py", "--task=sim", "--backend=cpu", "--grid=5", "--worlds=2",
-       "--steps=20", "--repeats=0", f"--out={out}")
+       "--steps=20", "--repeats=0", "--rest_speed=0.5", f"--out={out}")
   rows = json.load(open(out))["rows"]
   assert len(rows) == 1 and rows[0]["world_steps"] >= 2 * 20 and rows[0]["slots"] == 2
   assert rows[0]["world_steps_per_s"] > 0 and rows[0]["graph_mode"] == "default"

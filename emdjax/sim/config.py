@@ -45,7 +45,9 @@ class SimConfig:
   selfcollide: bool = True
   # Divergence checks.
   max_abs_coord: float = 10.0  # metres; beyond this a state counts as diverged
-  rest_speed: float = 0.5  # m/s; max vertex speed allowed after settling (sim_notes.md)
+  # m/s; max vertex speed allowed after settling: a blow-up detector above the end
+  # speeds of both backends (BUILD_NOTES.md, session 6), not a settling criterion.
+  rest_speed: float = 1.0
 
   def __post_init__(self):
     v.integer_at_least(self, "grid", 3)
