@@ -16,9 +16,12 @@ order), and its ``a``-th redraw after a divergence from
 numbers mapped onto the candidate vertices of the state, so all numbers are drawn up
 front and a resumed run draws exactly what an uninterrupted run draws.
 
-GPU batching: within a batch every world steps until the longest manipulation is
-done, so each manipulation round of a pool of sequences is sorted by duration (frames)
-before it is cut into batches (state order between steps is free).
+Scheduling: every sequence of a pool advances on its own. With MJX
+(``MjxSimulator.stream``) a freed slot takes the next ready manipulation at once (a
+sequence's next one, or a redraw), so slots drain only at the end of the pool; other
+simulators get everything ready in one ``simulate_grouped`` call (sorted by duration
+and cut into batches), repeatedly. Results and random numbers do not depend on the
+order, so both write the same dataset.
 """
 
 from __future__ import annotations
