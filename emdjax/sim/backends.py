@@ -209,7 +209,9 @@ class MjxSimulator:
   sorted by duration kept 76 % of the slot-steps busy for a round of 1,450 worlds in
   batches of 512, random batches ~60 %, near the H100 benchmark's 64 %; refilled
   slots idle only in the last few chunks.) A refilled slot starts from fresh Data,
-  so its result does not depend on the world that ran there before.
+  so its result does not depend on the world that ran there before. ``stream`` runs the
+  same slots for a caller whose work appears as results come back (the generator: a
+  sequence's next manipulation), so slots do not wait for a round of manipulations.
   The ``mjx.Model`` is an argument of the jitted function, never a closure constant
   (closing over it baked gigabytes of constants into the program).
 
