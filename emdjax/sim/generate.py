@@ -252,6 +252,7 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
     start_seq = writer.chunk_slice(writer.chunks_done).start if writer.chunks_done < writer.num_chunks else n
     bar = tqdm.tqdm(total=n, initial=start_seq, unit="seq", desc="generate", smoothing=0.1)
   counts = {"world_steps": 0}
+  prior_rejected = sum(writer.rejected)  # chunks written by an earlier, resumed run
   rejections = {"reasons": dict.fromkeys(backends.DIVERGENCE_REASONS, 0),
                 "at_step": [0] * g.length}
   try:
@@ -271,8 +272,10 @@ def generate(path: str, sim_config: SimConfig, gen_config: GenerateConfig,
           if getattr(simulator, "slot_steps", 0):  # MJX: share of slot-steps in use
             extra["busy"] = f"{counts['world_steps'] / simulator.slot_steps:.0%}"
           rate = counts["world_steps"] / (time.perf_counter() - t0)
-          bar.set_postfix(world_steps_per_s=f"{rate:.0f}", rejected=sum(writer.rejected),
-                          **extra)
+          # Redraws so far: those of chunks written by earlier runs, plus all of this
+          # run's (also in chunks still running, like ``why``).
+          bar.set_postfix(world_steps_per_s=f"{rate:.0f}",
+                          rejected=prior_rejected + sum(rejections["at_step"]), **extra)
         if stop_after_chunks is not None and writer.chunks_done >= stop_after_chunks:
           raise StopGeneration(f"stopped after {writer.chunks_done} chunks (test hook)")
 
