@@ -181,26 +181,35 @@ def test_divergence_reasons_name_each_cause():
                  "overflow": []}
 
 
-def _flag_once(monkeypatch, call, world):
-  """Makes ``world`` of the ``call``-th simulator call look still moving (redrawn)."""
+def _edit_results(monkeypatch, edit):
+  """Every simulator the generator makes passes its results through
+  ``edit(sim_config, vertices, result) -> result``."""
   real = generate.sharded.make_simulator
-  calls = []
 
-  class StillMoving:
+  class Edited:
     def __init__(self, sim):
       self.sim, self.config, self.backend = sim, sim.config, sim.backend
 
     def simulate(self, vertices, actions):
-      res = self.sim.simulate(vertices, actions)
-      calls.append(len(actions))
-      if len(calls) == call:
-        speed, div = res.max_speed.copy(), res.diverged.copy()
-        speed[world], div[world] = 10 * self.config.rest_speed, True
-        res = res._replace(max_speed=speed, diverged=div)
-      return res
+      return edit(self.config, vertices, self.sim.simulate(vertices, actions))
 
   monkeypatch.setattr(generate.sharded, "make_simulator",
-                      lambda *a, **k: StillMoving(real(*a, **k)))
+                      lambda *a, **k: Edited(real(*a, **k)))
+
+
+def _flag_once(monkeypatch, call, world):
+  """Makes ``world`` of the ``call``-th simulator call look still moving (redrawn)."""
+  calls = []
+
+  def edit(config, vertices, res):
+    calls.append(len(vertices))
+    if len(calls) == call:
+      speed, div = res.max_speed.copy(), res.diverged.copy()
+      speed[world], div[world] = 10 * config.rest_speed, True
+      res = res._replace(max_speed=speed, diverged=div)
+    return res
+
+  _edit_results(monkeypatch, edit)
 
 
 def test_rejections_are_counted_by_reason_and_step(tmp_path, monkeypatch):
@@ -291,22 +300,15 @@ def test_redraw_falls_back_to_a_new_sequence_after_step_redraws(tmp_path, monkey
   # Every second manipulation fails. "manipulation" with step_redraws 2 redraws it
   # once from the same state, then starts a new sequence (from flat); "sequence"
   # starts over after every failure. Six failures reach max_attempts.
-  real = generate.sharded.make_simulator
   flat = cloth.flat_vertices(SIM)
   starts = []
 
-  class FailsAfterFlat:
-    def __init__(self, sim):
-      self.sim, self.config, self.backend = sim, sim.config, sim.backend
+  def fail_after_flat(_, vertices, res):
+    is_flat = np.all(np.abs(vertices - flat) < 1e-9, axis=(1, 2))
+    starts.append(int(is_flat.sum()))
+    return res._replace(diverged=~is_flat)
 
-    def simulate(self, vertices, actions):
-      res = self.sim.simulate(vertices, actions)
-      is_flat = np.all(np.abs(vertices - flat) < 1e-9, axis=(1, 2))
-      starts.append(int(is_flat.sum()))
-      return res._replace(diverged=~is_flat)
-
-  monkeypatch.setattr(generate.sharded, "make_simulator",
-                      lambda *a, **k: FailsAfterFlat(real(*a, **k)))
+  _edit_results(monkeypatch, fail_after_flat)
   gen = dataclasses.replace(GEN, num_train=1, num_test=0, num_val=0, max_attempts=6,
                             step_redraws=2, redraw=redraw)
   with pytest.raises(RuntimeError, match=r"diverged 6 times"):

@@ -92,6 +92,11 @@ def _plan(config: SimConfig, vertices, actions) -> _Plan:
   return _Plan(x, a, pinned, grasped, move, total)
 
 
+def _world(plan: _Plan, w: int) -> _Plan:
+  """World ``w`` of ``plan`` (each field without its batch axis)."""
+  return _Plan(*(f[w] for f in plan))
+
+
 DIVERGENCE_REASONS = ("non_finite", "outside", "not_at_rest", "sim_error", "overflow")
 
 
@@ -399,8 +404,7 @@ class MjxSimulator:
       try:
         qp, qv, bt, peak = self._run(plan, worlds)
       except Exception as e:  # pylint: disable=broad-except
-        if not (self.shrink_on_oom and self.batch_size > 1 and self.shrinks < self.max_shrink
-                and is_out_of_memory(e)):
+        if not self._can_shrink(e):
           raise
         self._shrink(e)
         return self.simulate(vertices, actions)
@@ -409,19 +413,30 @@ class MjxSimulator:
       if (worlds.size == 0 or not self.grow_on_overflow or attempt == self.max_regrow
           or not self._grow(bits[worlds], peak)):
         break
-    overflow = (bits & _CORRUPT_BITS) != 0
     self.last_epa_horizon = (bits & _EPA_HORIZON_BIT) != 0  # [B], this call's worlds
-    self.epa_horizon_worlds += int(np.count_nonzero(self.last_epa_horizon))
-    qpos = qpos.reshape(b, v, 3)
-    qvel = qvel.reshape(b, v, 3)
+    return self._result(plan, qpos, qvel, bits)
+
+  def _result(self, plan: _Plan, qpos: np.ndarray, qvel: np.ndarray,
+              bits: np.ndarray) -> SimResult:
+    """The ``SimResult`` of ``plan``'s worlds from their final qpos, qvel [B, 3 V] (zero
+    for worlds that never ran) and overflow bits [B]; counts the EPA-horizon worlds and,
+    with ``raise_on_overflow``, raises for corrupt ones."""
+    b, v = plan.pinned.shape
+    overflow = (bits & _CORRUPT_BITS) != 0
+    self.epa_horizon_worlds += int(np.count_nonzero(bits & _EPA_HORIZON_BIT))
     if overflow.any() and self.raise_on_overflow:
       raise RuntimeError(
           f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits & _CORRUPT_BITS))}) in "
           f"worlds {np.nonzero(overflow)[0][:10]}; peak demand {self.peak_usage}; raise "
           f"naconmax_per_world ({self.naconmax_per_world}) or njmax ({self.njmax})")
-    speeds = np.linalg.norm(qvel, axis=-1).max(axis=1)
-    steps = plan.total_steps.copy()
-    return _checks(c, plan, qpos + self.rest, speeds, np.zeros(b, bool), overflow, steps)
+    speeds = np.linalg.norm(qvel.reshape(b, v, 3), axis=-1).max(axis=1)
+    return _checks(self.config, plan, qpos.reshape(b, v, 3) + self.rest, speeds,
+                   np.zeros(b, bool), overflow, plan.total_steps.copy())
+
+  def _can_shrink(self, error: Exception) -> bool:
+    """Whether ``error`` is an out-of-memory error that halving the slots may fix."""
+    return (self.shrink_on_oom and self.batch_size > 1 and self.shrinks < self.max_shrink
+            and is_out_of_memory(error))
 
   def _run(self, plan: _Plan, worlds: np.ndarray):
     """Rolls ``worlds`` (indices into ``plan``) through ``batch_size`` slots, refilled
@@ -435,7 +450,7 @@ class MjxSimulator:
 
     def take(k):
       rows = [queue.pop() for _ in range(min(k, len(queue)))]
-      return [(r, self._job(plan, worlds[r])) for r in rows]
+      return [(r, self._job(_world(plan, worlds[r]))) for r in rows]
 
     def give(rows, qp, qv, bt):
       out_q[rows], out_v[rows], out_b[rows] = qp, qv, bt
@@ -443,11 +458,11 @@ class MjxSimulator:
     peak = self._slot_loop(take, give, {})
     return out_q, out_v, out_b, peak
 
-  def _job(self, plan: _Plan, w: int) -> tuple:
-    """Slot inputs of world ``w`` of ``plan``: start qpos [3 V], pinned [3 V], (dx, dy),
+  def _job(self, world: _Plan) -> tuple:
+    """Slot inputs of one world (``_world``): start qpos [3 V], pinned [3 V], (dx, dy),
     move steps, total steps."""
-    return ((plan.vertices[w] - self.rest).reshape(-1), np.repeat(plan.pinned[w], 3),
-            plan.actions[w, 4:6], plan.move_steps[w], plan.total_steps[w])
+    return ((world.vertices - self.rest).reshape(-1), np.repeat(world.pinned, 3),
+            world.actions[4:6], world.move_steps, world.total_steps)
 
   def _slot_loop(self, take: Callable[[int], list], give: Callable[..., None],
                  inflight: dict) -> np.ndarray:
@@ -559,21 +574,13 @@ class MjxSimulator:
     the slots are halved and the interrupted items start over.
     """
     c = self.config
-    rows: dict = {}  # key -> (vertices, action, pinned, move, total) of pulled items
+    rows: dict = {}  # key -> its world's _Plan row (``_world``), while unfinished
     front: list = []  # (key, job) to run before anything new: reruns, interrupted
-    held: dict = {}  # key -> overflow bits, worlds to rerun with grown buffers
+    held: dict = {}  # key -> (qpos, qvel, bits) of worlds to rerun with grown buffers
 
-    def result(keys, qpos, speeds, bits, steps):
-      x = np.stack([rows[k][0] for k in keys])
-      plan = _Plan(x, np.stack([rows[k][1] for k in keys]),
-                   np.stack([rows[k][2] for k in keys]),
-                   np.array([rows[k][4] > 0 for k in keys]),
-                   np.array([rows[k][3] for k in keys], np.int64),
-                   np.array([rows[k][4] for k in keys], np.int64))
-      overflow = (bits & _CORRUPT_BITS) != 0
-      epa = (bits & _EPA_HORIZON_BIT) != 0
-      self.epa_horizon_worlds += int(np.count_nonzero(epa))
-      return _checks(c, plan, qpos, speeds, np.zeros(len(keys), bool), overflow, steps)
+    def finish(keys, qp, qv, bits):
+      plan = _Plan(*(np.stack(f) for f in zip(*(rows.pop(k) for k in keys))))
+      push(keys, self._result(plan, qp, qv, bits))
 
     def take(k):
       out = [front.pop(0) for _ in range(min(k, len(front)))]
@@ -581,39 +588,18 @@ class MjxSimulator:
         items = pull(k - len(out))
         if not items:
           break
-        keys = [it[0] for it in items]
         plan = _plan(c, np.stack([it[1] for it in items]), np.stack([it[2] for it in items]))
         idle = []
-        for i, key in enumerate(keys):
-          rows[key] = (plan.vertices[i], plan.actions[i], plan.pinned[i],
-                       int(plan.move_steps[i]), int(plan.total_steps[i]))
+        for i, (key, _, _) in enumerate(items):
+          rows[key] = _world(plan, i)
           if plan.total_steps[i] > 0:
-            out.append((key, self._job(plan, i)))
+            out.append((key, self._job(rows[key])))
           else:
-            idle.append(i)
+            idle.append(key)
         if idle:  # nothing grasped: the state stays as it is, at once
-          ik = [keys[i] for i in idle]
-          x = plan.vertices[idle]
-          res = result(ik, x, np.zeros(len(ik)), np.zeros(len(ik), np.int64),
-                       np.zeros(len(ik), np.int64))
-          for key in ik:
-            del rows[key]
-          push(ik, res)
+          zeros = np.zeros((len(idle), 3 * c.num_vertices))
+          finish(idle, zeros, zeros, np.zeros(len(idle), np.int64))
       return out
-
-    def finish(keys, qp, qv, bits):
-      if self.raise_on_overflow and ((bits & _CORRUPT_BITS) != 0).any():
-        raise RuntimeError(
-            f"MJX buffer overflow (bits {int(np.bitwise_or.reduce(bits & _CORRUPT_BITS))}); "
-            f"peak demand {self.peak_usage}; raise naconmax_per_world "
-            f"({self.naconmax_per_world}) or njmax ({self.njmax})")
-      v = c.num_vertices
-      speeds = np.linalg.norm(qv.reshape(len(keys), v, 3), axis=-1).max(axis=1)
-      res = result(keys, qp.reshape(len(keys), v, 3) + self.rest, speeds, bits,
-                   np.array([rows[k][4] for k in keys], np.int64))
-      for key in keys:
-        del rows[key]
-      push(keys, res)
 
     def give(keys, qp, qv, bits):
       corrupt = (bits & _CORRUPT_BITS) != 0
@@ -631,8 +617,7 @@ class MjxSimulator:
       try:
         peak = self._slot_loop(take, give, inflight)
       except Exception as e:  # pylint: disable=broad-except
-        if not (self.shrink_on_oom and self.batch_size > 1 and self.shrinks < self.max_shrink
-                and is_out_of_memory(e)):
+        if not self._can_shrink(e):
           raise
         self._shrink(e)
         front[:0] = list(inflight.items())
@@ -640,22 +625,17 @@ class MjxSimulator:
       if not held:
         return
       keys = list(held)
-      bits = np.array([held[k][2] for k in keys], np.int64)
+      qp, qv, bits = (np.stack(f) for f in zip(*(held[k] for k in keys)))
+      held.clear()
       self._regrows += 1
-      if not self._grow(bits, peak):  # nothing can help: they finish as they are
-        qp, qv = np.stack([held[k][0] for k in keys]), np.stack([held[k][1] for k in keys])
-        held.clear()
+      if self._grow(bits, peak):
+        front.extend((key, self._job(rows[key])) for key in keys)
+      else:  # nothing can help: they finish as they are
         finish(keys, qp, qv, bits)
         self._regrows = self.max_regrow
         front.extend(take(self.batch_size))  # what finishing them made ready, if any
         if not front:
           return
-      else:
-        for key in keys:
-          x, a, pinned_v, mv, tot = rows[key]
-          front.append((key, ((x - self.rest).reshape(-1), np.repeat(pinned_v, 3), a[4:6],
-                              mv, tot)))
-      held.clear()
 
   def _shrink(self, error: Exception) -> None:
     """Halves ``batch_size`` after an out-of-memory ``error`` (see the class doc)."""

@@ -190,7 +190,7 @@ def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: st
   diffs = []
   for section in ("model", "train", "voxel"):
     a, b = stored.get(section, {}), current[section]
-    a = {**{k: v for k, v in defaults[section].items() if k not in a}, **a} if a else a
+    a = {**defaults[section], **a} if a else a
     for key in sorted(set(a) | set(b)):
       if (section == "train" and key in RESUMABLE_FIELDS or
           section == "model" and key in RESUMABLE_MODEL_FIELDS):
