@@ -305,6 +305,7 @@ class MjxSimulator:
     self.slot_steps = 0  # slot-steps stepped over all calls (busy or idle slots)
     self._regrows = 0
     self.last_epa_horizon = np.zeros(0, bool)  # per world of the last simulate call
+    prefer_cubin()
     self.model = cloth.build_model(config)
     # MuJoCo Warp refuses the flag (it never auto-resets a world anyway).
     self.model.opt.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
@@ -692,6 +693,19 @@ def _graph_mode_arg(graph_mode: str | None) -> dict:
     return {}
   import warp  # pylint: disable=g-import-not-at-top
   return {"graph_mode": getattr(warp.JaxCallableGraphMode, graph_mode.upper())}
+
+
+def prefer_cubin() -> None:
+  """Makes Warp build (and look up) CUDA kernels as CUBIN unless a format was chosen.
+
+  Warp's automatic choice is PTX when the driver is newer than its bundled toolkit
+  (the driver then JIT-compiles it at load) and CUBIN otherwise; a kernel cache built
+  ahead of time without a GPU (``scripts/warp_aot.py``) holds CUBIN, so the GPU must
+  ask for CUBIN to find it. The format does not enter Warp's module hash.
+  """
+  import warp  # pylint: disable=g-import-not-at-top
+  if warp.config.cuda_output is None:
+    warp.config.cuda_output = "cubin"
 
 
 def clear_graph_cache() -> None:
