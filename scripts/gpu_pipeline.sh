@@ -11,8 +11,9 @@
 # Everything goes to $WORK (logs, dataset, run, results/, export/); $WORK/DONE marks
 # the end. GEN_FLAGS and TRAIN_FLAGS add flags to the generator and the trainer (a dry
 # run on a tiny cloth: GEN_FLAGS="--grid=5 --num_train=6 ..."; see BUILD_NOTES.md).
-# A Warp kernel cache carried as .warpcache/warp_cache.tgz.* is restored
-# first (it skips ~330 s of kernel builds), and this machine's is saved to
+# A Warp kernel cache carried as .warpcache/warp_cache.tgz.* (scripts/warp_aot.py builds
+# one without a GPU, or an earlier run's export) is restored first (it skips ~330 s of
+# kernel builds), and this machine's is saved to
 # $WORK/export/warp/ after generation; so is a cut-off dataset carried as .gpudata/.
 set -u
 WORK=${WORK:-/tmp/emdjax_gpu}
@@ -60,7 +61,9 @@ chunks() { grep -o '"chunks_done": *[0-9]*' "$WORK/data/progress.json" 2>/dev/nu
   grep -o '[0-9]*$' || echo 0; }
 c0=$(chunks)
 (while [ "$(chunks)" -le "$c0" ]; do [ -f "$WORK/DONE" ] && exit 0; sleep 10; done
- save_warp && log "Warp cache saved early: $(du -sh "$WORK/export/warp" | cut -f1)") &
+ save_warp && log "Warp cache saved early: $(du -sh "$WORK/export/warp" | cut -f1); modules" \
+   "loaded from it: $(grep -c "(cached)" "$WORK/results/generate.log"), compiled here:" \
+   "$(grep -c "(compiled)" "$WORK/results/generate.log")") &
 log "generate: batch $BATCH"
 # GEN_POOL: chunks of 50 sequences simulated together; the default pools all of them
 # (MJX streams every sequence's manipulations through the refilled slots, and each chunk
