@@ -219,6 +219,9 @@ _SEEDS = flags.DEFINE_list("seeds", ["1"], "train: seeds trained side by side on
                             "first device (emdjax.train.multi; 1 = trainer.train's step)")
 _CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts: "
                                 "ModelConfig.conv_impl values to time")
+_SAMPLE_AHEAD = flags.DEFINE_list("sample_ahead", ["0"], "train_parts: TrainConfig."
+                                   "sample_ahead values of the whole-step rows (0: each "
+                                   "step samples its own batch)")
 _COMPUTE_DTYPE = flags.DEFINE_list("compute_dtype", ["float32"], "train/train_parts/plan: "
                                    "ModelConfig.compute_dtype values to time")
 _PAPER_STEPS = 1_250_000
@@ -369,9 +372,10 @@ def train_parts_task() -> list[dict]:
   vg = lambda f: jax.grad(lambda *a: jnp.sum(f(*a)), argnums=(0, 1))
   names = losses.loss_names(e.train)
   # Whole steps first (they decide the training settings), then the parts.
-  for impl, cd, unroll in itertools.product(_CONV_IMPL.value, _COMPUTE_DTYPE.value, (1, 4)):
+  for impl, cd, unroll, ahead in itertools.product(
+      _CONV_IMPL.value, _COMPUTE_DTYPE.value, (1, 4), [int(a) for a in _SAMPLE_AHEAD.value]):
     mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-    tc = dataclasses.replace(e.train, scan_unroll=unroll)
+    tc = dataclasses.replace(e.train, scan_unroll=unroll, sample_ahead=ahead)
     run = trainer.make_train_steps(mc, tc, lambda d, kk: augment.sample_batch(kk, d, vc, ac),
                                    200)
     state = [trainer.init_state(mc, tc)]
@@ -382,7 +386,8 @@ def train_parts_task() -> list[dict]:
 
     first, times = _timed(call, reps)
     add("train step (sampling + grads + update)", 1e3 * float(np.median(times)) / 200,
-        scan_unroll=unroll, conv_impl=impl, compute_dtype=cd, first_call_s=first)
+        scan_unroll=unroll, sample_ahead=ahead, conv_impl=impl, compute_dtype=cd,
+        first_call_s=first)
   for impl, cd in itertools.product(_CONV_IMPL.value, _COMPUTE_DTYPE.value):
     mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
     enc = lambda p, s, mc=mc: jax.vmap(emd.encode, (None, 0, None))(p, s, mc)

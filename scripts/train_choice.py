@@ -29,4 +29,5 @@ steps = [r for r in rows(sys.argv[1])
          and r.get("compute_dtype", "float32") == "float32"]
 if steps:
   best = min(steps, key=lambda r: r["ms"])
-  print(f"--conv_impl={best['conv_impl']} --scan_unroll={best['scan_unroll']}")
+  ahead = f" --sample_ahead={best['sample_ahead']}" if best.get("sample_ahead") else ""
+  print(f"--conv_impl={best['conv_impl']} --scan_unroll={best['scan_unroll']}{ahead}")

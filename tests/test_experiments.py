@@ -155,6 +155,10 @@ def test_train_choice_picks_the_fastest_whole_step(tmp_path):
   assert run(out) == "--conv_impl=gemm --scan_unroll=4"
   (tmp_path / "none.log").write_text("no rows yet\n")
   assert run(tmp_path / "none.log") == ""
+  ahead = rows + [{"task": "train_parts", "part": "train step (sampling + grads + update)",
+                   "ms": 3.0, "conv_impl": "gemm", "scan_unroll": 1, "sample_ahead": 100}]
+  (tmp_path / "ahead.json").write_text(json.dumps({"rows": ahead}))
+  assert run(tmp_path / "ahead.json") == "--conv_impl=gemm --scan_unroll=1 --sample_ahead=100"
 
 
 def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):

@@ -177,6 +177,33 @@ def test_scan_unroll_gives_the_same_numbers(tmp_path):
   jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=1e-6), pa, pb)
 
 
+def test_sample_ahead_draws_the_same_batches_and_numbers():
+  # 7 steps in blocks of 3 (two blocks and a remainder of one) against sampling
+  # inside each step: the same keys, so the same batches, losses and parameters.
+  e = _experiment(num_steps=7)
+  state0 = trainer.init_state(e.model, e.train)
+  out = {}
+  for ahead in (0, 3):
+    tc = dataclasses.replace(e.train, sample_ahead=ahead)
+    run = trainer.make_train_steps(e.model, tc, sheet_sample, 7)
+    state = jax.tree.map(jnp.copy, state0)
+    out[ahead] = run(state, SHEET)
+  (s0, l0), (s3, l3) = out[0], out[3]
+  assert int(s3.step) == 7 and l3["loss_s"].shape == (7,)
+  np.testing.assert_allclose(l3["loss_s"], l0["loss_s"], rtol=1e-6, atol=1e-7)
+  jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=1e-6),
+               s0.params, s3.params)
+  keys = jax.vmap(trainer.rng.step_key, in_axes=(None, 0))(
+      trainer.rng.stream(e.train.seed, "augment"), jnp.arange(7))
+  ahead = jax.vmap(sheet_sample, in_axes=(None, 0))(SHEET, keys)
+  for t in range(7):
+    one = sheet_sample(SHEET, trainer.rng.step_key(
+        trainer.rng.stream(e.train.seed, "augment"), t))
+    jax.tree.map(lambda a, b, t=t: np.testing.assert_array_equal(a[t], b), ahead, one)
+  with pytest.raises(ValueError, match="sample_ahead"):
+    dataclasses.replace(e.train, sample_ahead=-1)
+
+
 def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():
   # A checkpoint written before ModelConfig.compute_dtype existed was made with the
   # default (float32): resuming it with the default is fine, with bfloat16 it is not.

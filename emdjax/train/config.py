@@ -26,6 +26,10 @@ class TrainConfig:
   steps_per_call: int = 100
   eval_batch_size: int = 64
   scan_unroll: int = 1  # lax.scan unroll of the steps of one call
+  # Batches of this many steps are sampled by one vmapped sampler call before those
+  # steps run (0: each step samples its own inside the scan). Same keys, so the same
+  # batches; costs this many batches of device memory.
+  sample_ahead: int = 0
 
   def __post_init__(self):
     v.one_of(self, "losses", ("s+c", "s", "s+r"))
@@ -36,3 +40,4 @@ class TrainConfig:
               "steps_per_call", "eval_batch_size", "scan_unroll"):
       v.integer_at_least(self, f, 1)
     v.integer_at_least(self, "seed", 0)
+    v.integer_at_least(self, "sample_ahead", 0)

@@ -47,7 +47,7 @@ if TYPE_CHECKING:
 # TrainConfig fields that do not change the numbers of a run: a run may resume with
 # other values (e.g. a larger num_steps to train on).
 RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_call",
-                    "scan_unroll")
+                    "scan_unroll", "sample_ahead")
 # Model fields that change speed, not the function (a resume with another value is
 # not bit-identical, as one on another platform is not).
 RESUMABLE_MODEL_FIELDS = ("conv_impl",)
@@ -127,16 +127,38 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   ``data`` is any pytree (e.g. the training split on the device), passed as an
   argument so it is not baked into the program; ``state`` is donated. ``losses``
   holds one value per step: ``{"loss_s": [num_steps], ...}``.
+
+  With ``train_config.sample_ahead = K > 0`` the batches of K steps at a time are
+  drawn by one ``vmap`` of ``sample_fn`` over those steps' keys before the steps run
+  (many small sampling ops become a few large ones); the keys, and so the batches,
+  are those of sampling inside each step.
   """
   step = _step_fn(model_config, train_config)
   k_augment = rng.stream(train_config.seed, "augment")
+  ahead = min(train_config.sample_ahead, num_steps)
+
+  def steps(state, data, length):
+    if not ahead:
+      def body(state, _):
+        return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
+      return jax.lax.scan(body, state, None, length=length,
+                          unroll=min(train_config.scan_unroll, length))
+    keys = jax.vmap(rng.step_key, in_axes=(None, 0))(
+        k_augment, state.step + jnp.arange(length, dtype=state.step.dtype))
+    batches = jax.vmap(sample_fn, in_axes=(None, 0))(data, keys)
+    return jax.lax.scan(step, state, batches, unroll=min(train_config.scan_unroll, length))
 
   def run(state: TrainState, data: Any):
-    def body(state, _):
-      return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
-
-    return jax.lax.scan(body, state, None, length=num_steps,
-                        unroll=min(train_config.scan_unroll, num_steps))
+    if not ahead:
+      return steps(state, data, num_steps)
+    blocks, rest = divmod(num_steps, ahead)
+    state, losses = jax.lax.scan(lambda s, _: steps(s, data, ahead), state, None,
+                                 length=blocks)
+    losses = jax.tree.map(lambda x: x.reshape((blocks * ahead,) + x.shape[2:]), losses)
+    if rest:
+      state, tail = steps(state, data, rest)
+      losses = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), losses, tail)
+    return state, losses
 
   return jax.jit(run, donate_argnums=0)
 
