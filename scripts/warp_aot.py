@@ -19,6 +19,10 @@ than its bundled toolkit, and look for a ``.ptx`` file. Whether every module is 
 on the GPU is checked there: Warp logs "(cached)" or "(compiled)" per module.
 
   python scripts/warp_aot.py --out=.warpcache --arch=90   # H100 and H200: sm_90
+
+Module identities were the same under Python 3.11 (this venv) and 3.12 with the GPU
+machine's own wheels (BUILD_NOTES.md, session 7); the output tree is reused, and only
+this run's modules are packed.
 """
 
 import concurrent.futures
@@ -112,19 +116,21 @@ def compile_variant(module, block_dim, arch, root):
   return ident, block_dim, arch, time.time() - t
 
 
-def pack(root, out):
-  """``<out>/warp_cache.tgz.aa, .ab, ...`` of ``root/..`` (the ``warp/`` tree), in files of
-  15 MiB, holding only what a CUDA load reads (binaries and metadata)."""
+def pack(root, out, idents):
+  """``<out>/warp_cache.tgz.aa, .ab, ...`` of the module directories ``idents`` under
+  ``root`` (``warp/<version>/``), in files of 15 MiB, holding only what a CUDA load
+  reads (binaries and metadata); other directories in ``root`` (an earlier run's) are
+  left out."""
   for old in os.listdir(out):
     if old.startswith("warp_cache.tgz."):
       os.remove(os.path.join(out, old))
   tgz = os.path.join(out, "warp_cache.tgz")
   base = os.path.dirname(os.path.dirname(root))  # the parent of warp/<version>
   with tarfile.open(tgz, "w:gz") as tar:
-    for dirpath, _, files in os.walk(root):
-      for f in sorted(files):
+    for ident in sorted(set(idents)):
+      for f in sorted(os.listdir(os.path.join(root, ident))):
         if f.endswith((".cubin", ".ptx", ".meta")):
-          path = os.path.join(dirpath, f)
+          path = os.path.join(root, ident, f)
           tar.add(path, arcname=os.path.relpath(path, base))
   size = os.path.getsize(tgz)
   part, n = 15 << 20, 0
@@ -151,13 +157,15 @@ def main(argv):
   print(f"CPU run: {len(seen)} modules in {time.time() - t0:.0f} s; compiling "
         f"{len(jobs)} CUDA variants (extra block_dims {sorted(extra)})", flush=True)
   t1 = time.time()
+  idents = []
   with concurrent.futures.ThreadPoolExecutor(_WORKERS.value) as pool:
     futures = [pool.submit(compile_variant, m, d, a, root) for m, d, a in jobs]
     for i, f in enumerate(concurrent.futures.as_completed(futures), 1):
       ident, d, a, s = f.result()
+      idents.append(ident)
       print(f"[{i}/{len(jobs)} {time.time() - t1:.0f}s] {ident} block_dim={d} "
             f"sm_{a}: {s:.1f} s", flush=True)
-  size, parts = pack(root, out)
+  size, parts = pack(root, out, idents)
   print(f"done: {len(jobs)} variants in {time.time() - t1:.0f} s; {out}/warp_cache.tgz.* "
         f"({parts} files, {size / 2**20:.1f} MiB)")
 

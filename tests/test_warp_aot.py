@@ -62,13 +62,15 @@ def test_compiles_cubin_under_the_name_a_cuda_load_looks_for_and_packs_it(tmp_pa
   out = tmp_path / "pack"
   out.mkdir()
   (out / "warp_cache.tgz.zz").write_bytes(b"stale")  # an old pack is replaced
-  size, parts = warp_aot.pack(str(root), str(out))
+  (root / "wp_stale_0000000").mkdir()  # an earlier run's module: not packed
+  (root / "wp_stale_0000000" / "wp_stale_0000000.sm90.cubin").write_bytes(b"old")
+  size, parts = warp_aot.pack(str(root), str(out), [ident])
   assert parts == 1 and size > 0
   assert sorted(os.listdir(out)) == ["warp_cache.tgz.aa"]
   with tarfile.open(out / "warp_cache.tgz.aa") as tar:
     names = tar.getnames()
   assert f"warp/{wp.__version__}/{ident}/{name}" in names
-  assert not any(n.endswith(".cu") for n in names)
+  assert not any(n.endswith(".cu") or "stale" in n for n in names)
 
 
 def test_prefer_cubin_keeps_a_chosen_format(monkeypatch):
