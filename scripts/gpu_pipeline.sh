@@ -34,7 +34,7 @@ log "device: $(nvidia-smi -L 2>/dev/null | head -1)"
 # Run from a private copy of the code: later device calls re-send the working tree,
 # and a changed file must not reach a pipeline stage that is already under way.
 mkdir -p "$WORK/src"
-tar cf - --exclude=./.gpuwheels --exclude=./.git --exclude=./.venv --exclude=./outputs \
+tar cf - --exclude=./.gpuwheels --exclude=./.gpusite --exclude=./.git --exclude=./.venv --exclude=./outputs \
   --exclude=./.scratch --exclude=./data --exclude=./runs . | tar xf - -C "$WORK/src"
 cd "$WORK/src"
 export PYTHONPATH="$HOME/gpusite:$WORK/src"
