@@ -90,10 +90,9 @@ def run_simulator(grid):
 def model_block_dims(sim):
   """The distinct values of the model's ``BlockDim`` table (CUDA launch sizes)."""
   table = getattr(sim.mjx_model._impl, "block_dim", None)  # pylint: disable=protected-access
-  if table is None:
+  if table is None:  # an MJX without the table: nothing extra to compile
     return set()
-  values = vars(table).values() if hasattr(table, "__dict__") else table
-  return {int(x) for x in values if isinstance(x, (int, np.integer)) and x > 1}
+  return {int(x) for x in vars(table).values() if isinstance(x, (int, np.integer)) and x > 1}
 
 
 def variants(seen, extra):

@@ -136,31 +136,30 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   step = _step_fn(model_config, train_config)
   k_augment = rng.stream(train_config.seed, "augment")
   ahead = min(train_config.sample_ahead, num_steps)
+  unroll = lambda length: min(train_config.scan_unroll, length)
 
-  def steps(state, data, length):
-    if not ahead:
-      def body(state, _):
-        return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
-      return jax.lax.scan(body, state, None, length=length,
-                          unroll=min(train_config.scan_unroll, length))
+  def sampling_inside(state: TrainState, data: Any):
+    def body(state, _):
+      return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
+    return jax.lax.scan(body, state, None, length=num_steps, unroll=unroll(num_steps))
+
+  def sampled_ahead(state: TrainState, data: Any, length: int):
     keys = jax.vmap(rng.step_key, in_axes=(None, 0))(
         k_augment, state.step + jnp.arange(length, dtype=state.step.dtype))
     batches = jax.vmap(sample_fn, in_axes=(None, 0))(data, keys)
-    return jax.lax.scan(step, state, batches, unroll=min(train_config.scan_unroll, length))
+    return jax.lax.scan(step, state, batches, unroll=unroll(length))
 
-  def run(state: TrainState, data: Any):
-    if not ahead:
-      return steps(state, data, num_steps)
+  def in_blocks(state: TrainState, data: Any):
     blocks, rest = divmod(num_steps, ahead)
-    state, losses = jax.lax.scan(lambda s, _: steps(s, data, ahead), state, None,
+    state, losses = jax.lax.scan(lambda s, _: sampled_ahead(s, data, ahead), state, None,
                                  length=blocks)
     losses = jax.tree.map(lambda x: x.reshape((blocks * ahead,) + x.shape[2:]), losses)
     if rest:
-      state, tail = steps(state, data, rest)
+      state, tail = sampled_ahead(state, data, rest)
       losses = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), losses, tail)
     return state, losses
 
-  return jax.jit(run, donate_argnums=0)
+  return jax.jit(in_blocks if ahead else sampling_inside, donate_argnums=0)
 
 
 def make_evaluate(model_config: ModelConfig, chunk: int) -> Callable:
