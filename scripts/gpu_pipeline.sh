@@ -11,6 +11,10 @@
 # Everything goes to $WORK (logs, dataset, run, results/, export/); $WORK/DONE marks
 # the end. GEN_FLAGS and TRAIN_FLAGS add flags to the generator and the trainer (a dry
 # run on a tiny cloth: GEN_FLAGS="--grid=5 --num_train=6 ..."; see BUILD_NOTES.md).
+# GEN_BACKEND=cpu (with the GEN_FLAGS it was made with) takes a dataset made here with
+# C MuJoCo and carried as .gpudata/data.tgz.*: complete, it is used as is (the
+# generator checks that its parameters match and returns); evaluation still executes
+# plans in MJX warp.
 # A Warp kernel cache carried as .warpcache/warp_cache.tgz.* (scripts/warp_aot.py builds
 # one without a GPU, or an earlier run's export) is restored first (it skips ~330 s of
 # kernel builds), and this machine's is saved to
@@ -71,7 +75,8 @@ log "generate: batch $BATCH"
 # A failed run is resumed once (the generator keeps the chunks it wrote and finishes
 # the same dataset), while at least half the time is left.
 for attempt in 1 2; do
-  python3 experiments/generate_data.py --out="$WORK/data" --backend=mjx --batch_size="$BATCH" \
+  python3 experiments/generate_data.py --out="$WORK/data" --backend="${GEN_BACKEND:-mjx}" \
+     --batch_size="$BATCH" \
      ${GEN_POOL:+--pool_chunks=$GEN_POOL} ${GEN_FLAGS:-} >> "$WORK/results/generate.log" 2>&1
   rc=$?
   log "generate (attempt $attempt) rc=$rc $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
