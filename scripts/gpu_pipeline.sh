@@ -15,6 +15,9 @@
 # C MuJoCo and carried as .gpudata/data.tgz.*: complete, it is used as is (the
 # generator checks that its parameters match and returns); evaluation still executes
 # plans in MJX warp.
+# GEN_LIMIT_S caps MJX generation (a measurement of its speed, issue 3); with
+# FALLBACK=1 the carried .gpudata dataset is kept apart in $WORK/fallback/data, and a
+# generation cut off by the cap leaves training and evaluation to it (logged).
 # A Warp kernel cache carried as .warpcache/warp_cache.tgz.* (scripts/warp_aot.py builds
 # one without a GPU, or an earlier run's export) is restored first (it skips ~330 s of
 # kernel builds), and this machine's is saved to
@@ -49,10 +52,13 @@ fi
 
 # A dataset directory carried as .gpudata/data.tgz.* (gpu_wait.sh EXPORT=rawdata of a
 # cut-off run) is restored first: the generator resumes it where it stopped.
-if ls .gpudata/data.tgz.* >/dev/null 2>&1 && [ ! -e "$WORK/data" ]; then
-  cat .gpudata/data.tgz.* | tar xzf - -C "$WORK" && \
-    log "restored a carried dataset: $(tr -d ' \n' < "$WORK/data/progress.json" | cut -c1-40)"
+gdest="$WORK"; [ "${FALLBACK:-0}" = 1 ] && gdest="$WORK/fallback"
+if ls .gpudata/data.tgz.* >/dev/null 2>&1 && [ ! -e "$gdest/data" ]; then
+  mkdir -p "$gdest" && cat .gpudata/data.tgz.* | tar xzf - -C "$gdest" && \
+    log "restored a carried dataset to $gdest/data:" \
+      "$(tr -d ' \n' < "$gdest/data/progress.json" | cut -c1-40)"
 fi
+DATA="$WORK/data"
 
 # Save the Warp kernel cache as soon as this run's first chunk is on disk (every kernel is
 # built by then), so a run cut off by the end of the device time still brings it home
@@ -75,22 +81,34 @@ log "generate: batch $BATCH"
 # A failed run is resumed once (the generator keeps the chunks it wrote and finishes
 # the same dataset), while at least half the time is left.
 for attempt in 1 2; do
+  ${GEN_LIMIT_S:+timeout -s TERM -k 10 $GEN_LIMIT_S} \
   python3 experiments/generate_data.py --out="$WORK/data" --backend="${GEN_BACKEND:-mjx}" \
      --batch_size="$BATCH" \
      ${GEN_POOL:+--pool_chunks=$GEN_POOL} ${GEN_FLAGS:-} >> "$WORK/results/generate.log" 2>&1
   rc=$?
-  log "generate (attempt $attempt) rc=$rc $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ')"
+  log "generate (attempt $attempt) rc=$rc $(tail -n 3 "$WORK/results/generate.log" | tr '\n' ' ' |
+    tail -c 600)"
+  if { [ $rc -eq 124 ] || [ $rc -eq 137 ]; } && [ -n "${GEN_LIMIT_S:-}" ]; then
+    # The last progress-bar state is the speed measurement of the cut-off run.
+    log "generation cut at GEN_LIMIT_S=${GEN_LIMIT_S}s after $(chunks) chunks:" \
+      "$(tr '\r' '\n' < "$WORK/results/generate.log" | grep 'generate:' | tail -n 1)"
+    break
+  fi
   [ $rc -eq 0 ] || [ "$(left)" -lt $((DEADLINE_S / 2)) ] && break
 done
 save_warp
 log "Warp cache saved: $(du -sh "$WORK/export/warp" | cut -f1)"
-if [ $rc -ne 0 ]; then
+if [ $rc -ne 0 ] && [ -f "$WORK/fallback/data/progress.json" ]; then
+  DATA="$WORK/fallback/data"
+  log "generation rc=$rc: training and evaluation use the carried dataset $DATA"
+elif [ $rc -ne 0 ]; then
   # No dataset: nothing below can run (the Warp cache above is still worth keeping).
   log "generation failed: stopping"; touch "$WORK/DONE"; exit 1
+else
+  python3 experiments/pack_dataset.py --src="$DATA" --dst="$WORK/export/dataset" \
+     > "$WORK/results/pack.log" 2>&1
+  log "pack rc=$? $(du -sh "$WORK/export/dataset" 2>/dev/null | cut -f1)"
 fi
-python3 experiments/pack_dataset.py --src="$WORK/data" --dst="$WORK/export/dataset" \
-   > "$WORK/results/pack.log" 2>&1
-log "pack rc=$? $(du -sh "$WORK/export/dataset" 2>/dev/null | cut -f1)"
 
 # A benchmark run beside this pipeline may leave its fastest training-step settings in
 # $WORK/train_choice (e.g. "--conv_impl=gemm --scan_unroll=4"); they change speed only.
@@ -102,7 +120,7 @@ log "train C4 for ${budget}s${TRAIN_XLA_FLAGS:+ (XLA_FLAGS=$TRAIN_XLA_FLAGS)}"
 # TRAIN_XLA_FLAGS: XLA flags for this stage only (e.g. command buffers a flag sweep found
 # faster); generation and evaluation keep the environment's.
 XLA_FLAGS="${TRAIN_XLA_FLAGS:-${XLA_FLAGS:-}}" \
-  python3 experiments/train.py --config=C4 --data="$WORK/data" --workdir="$WORK/runs/C4" \
+  python3 experiments/train.py --config=C4 --data="$DATA" --workdir="$WORK/runs/C4" \
    --eval_every=2500 --checkpoint_every=2500 --log_every=500 --time_limit_s="$budget" \
    --progress=false $choice ${TRAIN_FLAGS:-} > "$WORK/results/train.log" 2>&1
 log "train rc=$? $(tail -n 1 "$WORK/results/train.log")"
@@ -115,26 +133,26 @@ tar czf - -C "$WORK/runs/C4" checkpoints/best metrics.jsonl 2>/dev/null |
 log "checkpoint exported: $(du -sh "$WORK/export/ckpt" | cut -f1)"
 
 log "evaluate prediction"
-python3 experiments/evaluate_prediction.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+python3 experiments/evaluate_prediction.py --data="$DATA" --runs="$WORK/runs/C4" \
    --splits=test,train --out="$WORK/results" > "$WORK/results/eval_prediction.log" 2>&1
 log "evaluate prediction rc=$?"
 
 log "evaluate planning ($PER_KIND per kind, executed in MJX warp)"
-python3 experiments/evaluate_planning.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+python3 experiments/evaluate_planning.py --data="$DATA" --runs="$WORK/runs/C4" \
    --planners=latent,voxel --splits=test --per_kind="$PER_KIND" --backend=mjx \
    --batch_size="$PER_KIND" --out="$WORK/results" > "$WORK/results/eval_planning.log" 2>&1
 log "evaluate planning rc=$?"
 
 if [ -f experiments/compare_planners.py ] && [ "$(left)" -gt 150 ]; then
   log "compare planners"
-  python3 experiments/compare_planners.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+  python3 experiments/compare_planners.py --data="$DATA" --runs="$WORK/runs/C4" \
      --per_kind="$PER_KIND" --backend=mjx --batch_size="$PER_KIND" --out="$WORK/results" \
      > "$WORK/results/compare_planners.log" 2>&1
   log "compare planners rc=$?"
 fi
 if [ -f experiments/region_goal.py ] && [ "$(left)" -gt 60 ]; then
   log "region goal"
-  python3 experiments/region_goal.py --data="$WORK/data" --runs="$WORK/runs/C4" \
+  python3 experiments/region_goal.py --data="$DATA" --runs="$WORK/runs/C4" \
      --backend=mjx --batch_size=1 --steps=1 --out="$WORK/results/region_goal" \
      > "$WORK/results/region_goal.log" 2>&1
   log "region goal rc=$?"

@@ -101,6 +101,65 @@ def test_grasp_off_cloth_leaves_it_unchanged(cpu_sim):
   np.testing.assert_allclose(nxt, flat, atol=1e-6)  # no frame shift without a grasp
 
 
+def _flat_points(rng, n, half=0.7):
+  return rng.uniform(-half, half, (n, 2))
+
+
+def test_snap_lets_every_point_on_the_coarse_cloth_grasp():
+  flat = cloth.flat_vertices(CFG)
+  pts = _flat_points(np.random.default_rng(0), 2000)
+  x = np.broadcast_to(flat, (len(pts),) + flat.shape)
+  acts = np.concatenate([pts, pts, np.zeros_like(pts)], axis=1)
+  plain = manip.grasp_mask(x, acts, CFG.pick_radius).any(axis=1)
+  snapped = manip.grasp_mask(x, acts, CFG.pick_radius, CFG.snap_radius)
+  assert 0.3 < plain.mean() < 0.5, plain.mean()  # 2.5 cm of a 7 cm cell: ~40 % hit
+  assert snapped.any(axis=1).all()
+  # Each snapped grasp pins exactly its nearest vertex (the pick radius is below the
+  # spacing), and every grasp that hit before still pins what it pinned.
+  nearest = np.argmin(np.linalg.norm(flat[None, :, :2] - pts[:, None], axis=-1), axis=1)
+  np.testing.assert_array_equal(snapped.sum(axis=1), 1)
+  np.testing.assert_array_equal(snapped[np.arange(len(pts)), nearest], True)
+  np.testing.assert_array_equal(snapped[plain],
+                                manip.grasp_mask(x, acts, CFG.pick_radius)[plain])
+
+
+def test_snap_keeps_vertex_grasps_and_far_points():
+  rng = np.random.default_rng(1)
+  flat = cloth.flat_vertices(CFG)
+  # A crumpled state: grasps at vertices (the generator's) pin what they pinned before.
+  x = np.stack([flat + rng.normal(0, 0.05, flat.shape) for _ in range(64)])
+  idx = rng.integers(0, CFG.num_vertices, (64, 2))
+  g = np.take_along_axis(x[..., :2], idx[..., None], axis=1).reshape(64, 4)
+  acts = np.concatenate([g, np.zeros((64, 2))], axis=1)
+  np.testing.assert_array_equal(
+      manip.grasp_mask(x, acts, CFG.pick_radius, CFG.snap_radius),
+      manip.grasp_mask(x, acts, CFG.pick_radius))
+  # Points farther than the snap radius from every vertex still grasp nothing: 5 cm
+  # beyond the edge (a failure-to-grasp example's distance) and far off the cloth.
+  far = np.array([[0.75, 0.0, 0.75, 0.0, 0.1, 0.0], [0.0, -0.751, 2.0, 2.0, 0.1, 0.0]])
+  assert not manip.grasp_mask(flat[None].repeat(2, 0), far, CFG.pick_radius,
+                              CFG.snap_radius).any()
+
+
+def test_snap_radius():
+  assert CFG.grasp_snap and CFG.snap_radius == pytest.approx(0.07 / np.sqrt(2))
+  assert SimConfig(grasp_snap=False).snap_radius == 0.0
+  assert SimConfig(grid=7).snap_radius == pytest.approx(2 * CFG.pick_radius)  # capped
+  with pytest.raises(ValueError, match="grasp_snap"):
+    SimConfig(grasp_snap="yes")
+
+
+def test_grasp_between_vertices_folds_the_corner(tiny_sim):
+  # On the 7 x 7 cloth (23 cm spacing) a point 3 cm inside the corner vertex grasps it.
+  flat = cloth.flat_vertices(TINY)
+  act = np.array([[-0.67, -0.68, -0.67, -0.68, 0.4, 0.4]])
+  res = tiny_sim.simulate(flat[None], act)
+  assert res.grasped[0] and not res.diverged[0]
+  assert np.linalg.norm(res.vertices[0, 0, :2] - [-0.3, -0.3]) < 0.05
+  off = backends.make_simulator(dataclasses.replace(TINY, grasp_snap=False), "cpu")
+  assert not off.simulate(flat[None], act).grasped[0]
+
+
 def test_one_corner_fold_reaches_target_and_stays(cpu_sim):
   flat = cloth.flat_vertices(CFG)
   action = np.array([[-0.7, -0.7, -0.7, -0.7, 0.7, 0.7]])  # corner to the centre

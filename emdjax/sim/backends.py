@@ -85,7 +85,7 @@ class _Plan(NamedTuple):
 def _plan(config: SimConfig, vertices, actions) -> _Plan:
   x = manip.check_vertices(vertices, config.num_vertices)
   a = manip.check_actions(actions, batch=x.shape[0])
-  pinned = manip.grasp_mask(x, a, config.pick_radius)
+  pinned = manip.grasp_mask(x, a, config.pick_radius, config.snap_radius)
   grasped = pinned.any(axis=1)
   move = manip.num_move_steps(np.linalg.norm(a[:, 4:6], axis=1), config)
   total = np.where(grasped, move + manip.num_settle_steps(config), 0)

@@ -24,6 +24,11 @@ class SimConfig:
   speed: float = 0.02  # metres per frame, horizontal and vertical independently
   settle_frames: int = 16
   pick_radius: float = 0.025  # vertices within this xy distance of a grasp point are pinned
+  # A grasp point first moves to its nearest vertex within ``snap_radius`` (half the
+  # diagonal of a flat grid cell), so every point on the cloth grasps it, as on the
+  # paper's 81 x 81 mesh where the pick radius exceeds that half diagonal. Off: on a
+  # coarse grid, points between vertices grasp nothing (60 % of the flat 21 x 21 cloth).
+  grasp_snap: bool = True
   # Physics.
   timestep: float = 0.004
   mass: float = 1.0  # total cloth mass, kg
@@ -61,6 +66,7 @@ class SimConfig:
     v.one_of(self, "elastic2d", ("none", "bend", "stretch", "both"))
     v.one_of(self, "edge_equality", (True, False))
     v.one_of(self, "selfcollide", (True, False))
+    v.one_of(self, "grasp_snap", (True, False))
     v.integer_at_least(self, "settle_frames", 0)
     v.integer_at_least(self, "solver_iterations", 1)
     v.integer_at_least(self, "ls_iterations", 1)
@@ -72,12 +78,26 @@ class SimConfig:
       raise ValueError(f"SimConfig.poisson must be < 0.5, got {self.poisson}")
 
   @property
-  def num_vertices(self) -> int:
-    return self.grid * self.grid
+  def spacing(self) -> float:
+    """Metres between neighbouring vertices of the flat cloth."""
+    return self.size / (self.grid - 1)
 
   @property
-  def spacing(self) -> float:
-    return self.size / (self.grid - 1)
+  def snap_radius(self) -> float:
+    """How far a grasp point may move to its nearest vertex (0 without snapping).
+
+    Half a flat cell's diagonal (4.95 cm on the default 21 x 21 cloth), at most twice
+    the pick radius: the failure-to-grasp examples of training put their grasp points
+    that far from any mesh point (``AugmentConfig.off_cloth_radius``, 5 cm), so they
+    grasp nothing in the simulator either, on any grid.
+    """
+    if not self.grasp_snap:
+      return 0.0
+    return min(self.spacing / 2 ** 0.5, 2 * self.pick_radius)
+
+  @property
+  def num_vertices(self) -> int:
+    return self.grid * self.grid
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,8 +6,11 @@ displacement. A one-handed manipulation has ``g2 == g1`` (both hands at one poin
 physically the same as one hand).
 
 Grasping pins every cloth vertex whose xy distance to a grasp point is at most
-``pick_radius`` (all layers of a folded cloth). A grasp point that finds no vertex
-grasps nothing; when neither does, the cloth stays put.
+``pick_radius`` (all layers of a folded cloth). With ``SimConfig.grasp_snap`` a grasp
+point first moves to its nearest vertex in xy when that lies within ``snap_radius``
+(half a flat grid cell's diagonal), so any point on a coarse cloth grasps the cloth
+under it; a point at a vertex (every generator grasp) stays where it is. A grasp point
+that finds no vertex grasps nothing; when neither does, the cloth stays put.
 
 Motion (paper, Data Generation): both hands start where they grasp and move
 identically, so each pinned vertex keeps its offset to its hand and follows
@@ -64,21 +67,47 @@ def check_vertices(vertices, num_vertices: int, name: str = "vertices") -> np.nd
   return x
 
 
-def grasp_mask(vertices: np.ndarray, actions: np.ndarray, pick_radius: float) -> np.ndarray:
+def snap_points(vertices: np.ndarray, points: np.ndarray, snap_radius: float) -> np.ndarray:
+  """Moves each point to its nearest vertex in xy if that lies within ``snap_radius``.
+
+  Args:
+    vertices: [B, V, 3] metres.
+    points: [B, 2] metres, same frame.
+    snap_radius: metres; 0 leaves every point where it is.
+
+  Returns:
+    [B, 2], the snapped points (the others unchanged).
+  """
+  xy = vertices[..., :2]
+  d = np.linalg.norm(xy - points[:, None, :], axis=-1)
+  nearest = np.argmin(d, axis=1)
+  near_xy = np.take_along_axis(xy, nearest[:, None, None], axis=1)[:, 0]
+  close = np.take_along_axis(d, nearest[:, None], axis=1)[:, 0] <= snap_radius
+  return np.where(close[:, None], near_xy, points)
+
+
+def grasp_mask(vertices: np.ndarray, actions: np.ndarray, pick_radius: float,
+               snap_radius: float = 0.0) -> np.ndarray:
   """Which vertices each action pins.
 
   Args:
     vertices: [B, V, 3] metres, the frame of the actions.
     actions: [B, 6] ``(g1x, g1y, g2x, g2y, dx, dy)``.
     pick_radius: metres; xy distance within which a grasp point pins a vertex.
+    snap_radius: metres; a grasp point first moves to its nearest vertex within this
+      xy distance (``snap_points``; 0: no snapping).
 
   Returns:
-    [B, V] bool, True for vertices within ``pick_radius`` of either grasp point.
+    [B, V] bool, True for vertices within ``pick_radius`` of either (snapped) grasp
+    point.
   """
   xy = vertices[..., :2]
-  d1 = np.linalg.norm(xy - actions[:, None, 0:2], axis=-1)
-  d2 = np.linalg.norm(xy - actions[:, None, 2:4], axis=-1)
-  return (d1 <= pick_radius) | (d2 <= pick_radius)
+  mask = np.zeros(xy.shape[:2], bool)
+  for g in (actions[:, 0:2], actions[:, 2:4]):
+    if snap_radius > 0:
+      g = snap_points(vertices, g, snap_radius)
+    mask |= np.linalg.norm(xy - g[:, None, :], axis=-1) <= pick_radius
+  return mask
 
 
 def move_time(displacement_norm, config: SimConfig):
