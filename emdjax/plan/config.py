@@ -30,6 +30,14 @@ class PlanConfig:
   # probability, as in the data (paper, Data Generation: equal probability).
   one_hand_prob: float = 0.5
   length_penalty: float = 0.0  # per-step penalty of plan_auto
+  # Beyond the paper (which lets the search move every coordinate freely): after each
+  # iRprop- update, grasp coordinates are clipped to [-grasp_bound, grasp_bound] (the
+  # voxel viewport's half extent: the network never sees a grasp outside it) and
+  # displacements to [-max_displacement, max_displacement] (the data's range), so the
+  # search cannot wander into actions the model never saw (a barely trained model's
+  # plans otherwise reach grasps metres off the cloth). False: the paper's search.
+  clip_actions: bool = True
+  grasp_bound: float = 1.0
   # Iterations per while-loop trip (the stop test runs once per trip). Results do not
   # depend on it; on a GPU larger values save the per-trip device->host round trip.
   check_every: int = 1
@@ -43,11 +51,16 @@ class PlanConfig:
   def __post_init__(self):
     v.one_of(self, "mode", ("latent", "voxel"))
     v.one_of(self, "grad_mode", GRAD_MODES)
+    v.one_of(self, "clip_actions", (True, False))
     for f in ("num_instances", "max_iterations", "patience", "check_every"):
       v.integer_at_least(self, f, 1)
     v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",
-               "grasp_range", "max_displacement")
+               "grasp_range", "max_displacement", "grasp_bound")
     v.non_negative(self, "length_penalty")
+    if self.grasp_range > self.grasp_bound:
+      raise ValueError(f"PlanConfig.grasp_range ({self.grasp_range}) exceeds "
+                       f"PlanConfig.grasp_bound ({self.grasp_bound}): initial plans "
+                       "would start outside the clipped domain")
     v.in_range(self, "one_hand_prob", 0.0, 1.0)
     if self.eta_plus < 1:
       raise ValueError(f"PlanConfig.eta_plus must be >= 1, got {self.eta_plus}")

@@ -30,11 +30,15 @@ Design decisions (see also notes/plan_notes.md):
 - Initial plans follow the data's action distribution: grasp points uniform in
   ``[-grasp_range, grasp_range]^2``, displacement uniform in
   ``[-max_displacement, max_displacement]^2``, and each manipulation one-handed
-  (``g2 = g1``) with probability ``one_hand_prob``. The search itself moves every
-  coordinate freely and does not clip actions to these ranges (nor does the paper).
+  (``g2 = g1``) with probability ``one_hand_prob``. With ``clip_actions`` (default;
+  beyond the paper) every update is followed by clipping grasp coordinates to
+  ``[-grasp_bound, grasp_bound]`` and displacements to ``[-max_displacement,
+  max_displacement]``; without it the search moves every coordinate freely, as in the
+  paper.
 - Static (recompile when changed): ``n``, the model, ``mode``, ``num_instances``,
-  ``max_iterations``, ``patience``, ``check_every``. Everything else in
-  ``PlanConfig`` is traced, so sweeping e.g. ``eta_plus`` does not recompile.
+  ``max_iterations``, ``patience``, ``check_every``, ``grad_mode``, ``clip_actions``.
+  Everything else in ``PlanConfig`` is traced, so sweeping e.g. ``eta_plus`` does not
+  recompile.
 - The loss is a weighted sum of cost terms (``emdjax.plan.costs``; keyword
   ``costs``): the functions are static, weights and data traced. Without
   ``costs`` it is the paper's state matching for ``mode`` (weight 1, the same numbers
@@ -115,11 +119,12 @@ class _Static(NamedTuple):
   check_every: int
   terms: tuple = ()  # the cost functions (static); their weights and data are traced
   grad_mode: str = "reverse"
+  clip_actions: bool = True
 
 
 def _static(config: PlanConfig, terms: tuple = ()) -> _Static:
   return _Static(config.mode, config.max_iterations, config.patience, config.check_every,
-                 terms, config.grad_mode)
+                 terms, config.grad_mode, config.clip_actions)
 
 
 def value_and_forward_grad(fun: Callable) -> Callable:
@@ -151,7 +156,15 @@ def _hyper(config: PlanConfig) -> dict[str, float]:
   # Python floats are traced (weakly typed) jit arguments: changing them never recompiles.
   return {f: float(getattr(config, f)) for f in (
       "eta_plus", "eta_minus", "step_init", "step_min", "step_max", "grasp_range",
-      "max_displacement", "one_hand_prob", "length_penalty")}
+      "max_displacement", "one_hand_prob", "length_penalty", "grasp_bound")}
+
+
+def _action_bounds(hyper: dict, clip: bool) -> jax.Array:
+  """[6] upper bounds of ``(g1x, g1y, g2x, g2y, dx, dy)`` (+inf without clipping)."""
+  if not clip:
+    return jnp.full((6,), jnp.inf, jnp.float32)
+  g, d = hyper["grasp_bound"], hyper["max_displacement"]
+  return jnp.asarray([g, g, g, g, d, d], jnp.float32)
 
 
 # ----------------------------------------------------------------------------- core
@@ -217,6 +230,7 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
   grad_fn = (value_and_forward_grad if static.grad_mode == "forward"
              else jax.value_and_grad)
   value_and_grad = jax.vmap(grad_fn(objective), in_axes=(0, None if lengths is None else 0))
+  bound = _action_bounds(hyper, static.clip_actions).astype(init_plans.dtype)
 
   class Carry(NamedTuple):
     it: jax.Array
@@ -237,7 +251,7 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
     updates, opt_state = tx.update(grad, c.opt_state)
     return Carry(
         it=c.it + 1,
-        plans=c.plans + updates,
+        plans=jnp.clip(c.plans + updates, -bound, bound),
         opt_state=opt_state,
         best_loss=jnp.where(improved, loss, c.best_loss),
         best_plans=jnp.where(improved[:, None, None], c.plans, c.best_plans),
