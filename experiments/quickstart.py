@@ -118,7 +118,7 @@ def main(argv):
     print(f"      {kind}: planned {res.errors.mean():.4f}  do-nothing "
           f"{nothing.errors.mean():.4f}  dataset actions {truth.errors.mean():.4f}  "
           f"({len(res.errors)} tasks, {res.plan_seconds / len(res.errors):.2f} s planning "
-          f"per task)", flush=True)
+          f"per task, {res.moved.mean():.0%} of planned actions grasped)", flush=True)
     figures.plan_rows(os.path.join(out, f"plans_{kind}.png"),
                       np.asarray(planning.observe_batch(tasks.start_vertices, exp.voxel)),
                       np.asarray(planning.observe_batch(tasks.goal_vertices, exp.voxel)), list(res.actions),

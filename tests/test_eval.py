@@ -81,3 +81,45 @@ def test_figures_write_pngs(tmp_path):
   with pytest.raises(ValueError, match="topdown"):
     figures.topdown(np.zeros((4, 4)))
   np.testing.assert_allclose(figures.topdown(vox[0]), vox[0].mean(2).T)
+
+
+def test_grasp_rate_counts_actions_that_moved_the_cloth():
+  import toys  # pylint: disable=g-import-not-at-top
+  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  from emdjax.data import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
+  from emdjax.eval import planning  # pylint: disable=g-import-not-at-top
+
+  def batch_step(vertices, actions):
+    # A stand-in simulator: a grasp with g1x < 0 lifts the cloth by 1 cm, any other
+    # grasps nothing and returns the state as it was (what both backends do).
+    out = np.array(vertices, copy=True)
+    out[actions[:, 0] < 0, :, 2] += 0.01
+    return out
+
+  flat = toys.flat_cloth()
+  k = 4
+  tasks = tasks_lib.Tasks(start_vertices=np.stack([flat] * k),
+                          goal_vertices=np.stack([flat] * k),
+                          actions=np.zeros((k, 2, 6), np.float32),
+                          seq_index=np.arange(k, dtype=np.int32))
+  acts = np.zeros((k, 2, 6), np.float32)
+  acts[:, :, 0] = [[-0.1, -0.1], [-0.1, 0.1], [0.1, 0.1], [0.1, -0.1]]
+  res = planning.execute_actions(tasks, acts, batch_step, data_config.VoxelConfig())
+  np.testing.assert_array_equal(res.moved, acts[:, :, 0] < 0)
+  s = planning.summarize(res)
+  assert s["grasp_rate"] == pytest.approx(0.5) and s["n"] == k
+  assert "grasp_rate" not in planning.summarize(
+      planning.do_nothing(tasks, data_config.VoxelConfig()))
+
+
+def test_planning_rows_add_the_grasp_rate_where_actions_ran():
+  from emdjax.eval import reports  # pylint: disable=g-import-not-at-top
+  stat = {"mean": 0.1, "std": 0.01, "median": 0.09, "n": 3}
+  results = {"test": {"do nothing": {"1-0": dict(stat)},
+                      "C4": {"1-0": dict(stat, grasp_rate=0.25)}}}
+  rows = reports.planning_rows(results)
+  by = {(r[1], r[2]): r for r in rows}
+  assert ("do nothing", "grasp_rate") not in by
+  row = by[("C4", "grasp_rate")]
+  assert row[3] == "0.2500" and row[4] == "-"  # ours, and no paper number beside it
+  assert by[("C4", "mean")][4] == f"{paper.TABLE4['test']['C4']['1-0']['mean']:.4f}"

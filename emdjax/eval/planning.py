@@ -44,6 +44,14 @@ class KindResult:
   predicted: np.ndarray | None = None  # [K, n, X, Y, Z] one-step predictions (closed loop)
   plan_seconds: float = 0.0  # wall time spent in planning (device-synchronised)
   search_losses: np.ndarray | None = None  # [K, I, T] of the first plan
+  # [K, n] whether each executed action changed the state. A grasp that finds no cloth
+  # returns the state unchanged (no frame shift), so this is the grasp success rate.
+  moved: np.ndarray | None = None
+
+
+def _moved(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+  """[B] whether a simulator step changed each state."""
+  return np.any(np.asarray(before) != np.asarray(after), axis=(1, 2))
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -75,7 +83,7 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
   states = np.asarray(tasks.start_vertices, np.float32)
   goal_in = observe_batch(jnp.asarray(tasks.goal_vertices), voxel_config)
   k = states.shape[0]
-  executed, predicted, plan_seconds, first_losses = [], [], 0.0, None
+  executed, predicted, moved, plan_seconds, first_losses = [], [], [], 0.0, None
   for t in range(n):
     keys = jax.random.split(rng.step_key(key, t), k)
     start_in = observe_batch(jnp.asarray(states), voxel_config)
@@ -90,12 +98,15 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
         start_in, jnp.asarray(first))
     predicted.append(np.asarray(one_step)[:, 0])
     executed.append(first)
-    states = np.asarray(batch_step(states, first), np.float32)
+    nxt = np.asarray(batch_step(states, first), np.float32)
+    moved.append(_moved(states, nxt))
+    states = nxt
   achieved = np.asarray(observe_batch(jnp.asarray(states), score_config))
   goals = np.asarray(observe_batch(jnp.asarray(tasks.goal_vertices), score_config))
   return KindResult(errors=_errors(achieved, goals), achieved=achieved,
                     actions=np.stack(executed, 1), predicted=np.stack(predicted, 1),
-                    plan_seconds=plan_seconds, search_losses=first_losses)
+                    plan_seconds=plan_seconds, search_losses=first_losses,
+                    moved=np.stack(moved, 1))
 
 
 def execute_actions(tasks: tasks_lib.Tasks, actions: np.ndarray, batch_step: BatchStep,
@@ -103,12 +114,16 @@ def execute_actions(tasks: tasks_lib.Tasks, actions: np.ndarray, batch_step: Bat
   """Executes given actions [K, n, 6] open loop and scores the outcome (baselines)."""
   score_config = dataclasses.replace(voxel_config, occlusion=False)
   states = np.asarray(tasks.start_vertices, np.float32)
+  moved = []
   for t in range(actions.shape[1]):
-    states = np.asarray(batch_step(states, np.asarray(actions[:, t], np.float32)), np.float32)
+    nxt = np.asarray(batch_step(states, np.asarray(actions[:, t], np.float32)), np.float32)
+    moved.append(_moved(states, nxt))
+    states = nxt
   achieved = np.asarray(observe_batch(jnp.asarray(states), score_config))
   goals = np.asarray(observe_batch(jnp.asarray(tasks.goal_vertices), score_config))
   return KindResult(errors=_errors(achieved, goals), achieved=achieved,
-                    actions=np.asarray(actions, np.float32))
+                    actions=np.asarray(actions, np.float32),
+                    moved=np.stack(moved, 1) if moved else None)
 
 
 def do_nothing(tasks: tasks_lib.Tasks, voxel_config: data_config.VoxelConfig) -> KindResult:
@@ -130,5 +145,9 @@ def random_actions(key: jax.Array, k: int, n: int,
 
 
 def summarize(result: KindResult) -> dict[str, float]:
-  """Mean, std, median and count of a kind's binary errors."""
-  return metrics.summarize(result.errors)
+  """Mean, std, median and count of a kind's binary errors, and (for executed
+  actions) ``grasp_rate``: the share of executed actions that moved the cloth."""
+  out = metrics.summarize(result.errors)
+  if result.moved is not None and result.moved.size:
+    out["grasp_rate"] = float(np.mean(result.moved))
+  return out

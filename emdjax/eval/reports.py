@@ -168,12 +168,16 @@ def planning_rows(results: dict) -> list[list]:
     for name, kinds in res.items():
       key = _paper_name(name).rstrip("*") + ("*" if name.endswith("*") else "")
       ref = paper.TABLE4.get(split, {}).get(key)
-      for stat in ("mean", "std", "median"):
+      # grasp_rate (ours, not in the paper): share of executed actions that moved the
+      # cloth; rows without executed actions (do nothing) have none.
+      stats = ("mean", "std", "median") + (
+          ("grasp_rate",) if any("grasp_rate" in s for s in kinds.values()) else ())
+      for stat in stats:
         row = [split, name, stat]
         for kind in paper.KINDS:
           s = kinds.get(kind)
-          row.append(f"{s[stat]:.4f}" if s else "-")
-          row.append(f"{ref[kind][stat]:.4f}" if ref else "-")
+          row.append(f"{s[stat]:.4f}" if s and stat in s else "-")
+          row.append(f"{ref[kind][stat]:.4f}" if ref and stat in ref.get(kind, {}) else "-")
         row.append(max((s["n"] for s in kinds.values()), default=0))
         rows.append(row)
   return rows
