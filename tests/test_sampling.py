@@ -131,3 +131,26 @@ def test_from_plan_config_and_bad_inputs():
     sampling.sample_plan(MODEL, PARAMS, start, goal, 0, jax.random.key(0), CEM)
   with pytest.raises(ValueError, match="costs must hold Cost"):
     sampling.sample_plan(MODEL, PARAMS, start, goal, 1, jax.random.key(0), CEM, costs=[1])
+
+
+def test_cem_samples_stay_in_the_clipped_domain():
+  start = np.zeros(VOX, np.float32)
+  start.reshape(-1)[:L] = 0.2
+  true = jnp.asarray([1.3, -1.3, 1.3, 1.3, 2.0, -2.0], jnp.float32)  # outside the box
+  goal = start.copy()
+  goal.reshape(-1)[:L] = np.asarray(_manipulate(PARAMS, jnp.asarray(start.reshape(-1)[:L]), true))
+  # A small box, so that the elites crowd its faces and unclipped samples spill over.
+  cfg = dataclasses.replace(CEM, grasp_range=0.3, grasp_bound=0.3, max_displacement=0.2)
+  clipped = sampling.sample_plan(MODEL, PARAMS, start, goal, 1, jax.random.key(0), cfg)
+  free = sampling.sample_plan(MODEL, PARAMS, start, goal, 1, jax.random.key(0),
+                              dataclasses.replace(cfg, clip_actions=False))
+  for plans in (np.asarray(clipped.instance_plans), np.asarray(clipped.plan)[None]):
+    assert np.abs(plans[..., :4]).max() <= cfg.grasp_bound + 1e-6
+    assert np.abs(plans[..., 4:]).max() <= cfg.max_displacement + 1e-6
+  free_plans = np.asarray(free.instance_plans)
+  assert (np.abs(free_plans[..., :4]).max() > cfg.grasp_bound
+          or np.abs(free_plans[..., 4:]).max() > cfg.max_displacement)
+  c = sampling.from_plan_config(PlanConfig(clip_actions=False, grasp_bound=0.9))
+  assert (c.clip_actions, c.grasp_bound) == (False, 0.9)
+  with pytest.raises(ValueError, match="grasp_bound"):
+    SamplingConfig(grasp_range=1.5)

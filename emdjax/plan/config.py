@@ -99,6 +99,11 @@ class SamplingConfig:
   grasp_range: float = 0.7
   max_displacement: float = 1.4
   one_hand_prob: float = 0.5
+  # CEM's Gaussian samples are clipped to the same domain as PlanConfig.clip_actions
+  # (grasps in [-grasp_bound, grasp_bound], displacements in [-max_displacement,
+  # max_displacement]), so both planners search the same actions.
+  clip_actions: bool = True
+  grasp_bound: float = 1.0
   # Plans evaluated per vectorized chunk (0: a whole round at once); bounds memory in
   # voxel mode, where every plan is decoded.
   eval_chunk: int = 0
@@ -111,7 +116,11 @@ class SamplingConfig:
     v.integer_at_least(self, "eval_chunk", 0)
     v.in_range(self, "smoothing", 0.0, 1.0)
     v.in_range(self, "one_hand_prob", 0.0, 1.0)
-    v.positive(self, "min_std", "grasp_range", "max_displacement")
+    v.positive(self, "min_std", "grasp_range", "max_displacement", "grasp_bound")
+    v.one_of(self, "clip_actions", (True, False))
+    if self.grasp_range > self.grasp_bound:
+      raise ValueError(f"SamplingConfig.grasp_range ({self.grasp_range}) exceeds "
+                       f"SamplingConfig.grasp_bound ({self.grasp_bound})")
     if self.num_elites > self.population:
       raise ValueError(f"SamplingConfig.num_elites ({self.num_elites}) exceeds "
                        f"SamplingConfig.population ({self.population})")

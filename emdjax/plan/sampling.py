@@ -49,11 +49,13 @@ class _Static(NamedTuple):
   num_elites: int
   eval_chunk: int
   terms: tuple
+  clip_actions: bool = True
 
 
 def _hyper(config: SamplingConfig) -> dict[str, float]:
   return {f: float(getattr(config, f)) for f in (
-      "smoothing", "min_std", "grasp_range", "max_displacement", "one_hand_prob")}
+      "smoothing", "min_std", "grasp_range", "max_displacement", "one_hand_prob",
+      "grasp_bound")}
 
 
 def _search(model, params, task, cost_args, key, hyper, n, static):
@@ -76,6 +78,7 @@ def _search(model, params, task, cost_args, key, hyper, n, static):
   scale = jnp.asarray([r, r, r, r, d, d], jnp.float32) / np.sqrt(3.0)
   mean0 = jnp.zeros((n, planner.ACTION_SIZE), jnp.float32)
   std0 = jnp.broadcast_to(scale, (n, planner.ACTION_SIZE))
+  bound = planner._action_bounds(hyper, static.clip_actions)
 
   def one_round(carry, t):
     mean, std, best_loss, best_plan, _, _ = carry
@@ -83,6 +86,7 @@ def _search(model, params, task, cost_args, key, hyper, n, static):
     plans = planner._draw_plans(k_uniform, n, pop, hyper)
     if static.method == "cem":
       gauss = mean + std * jax.random.normal(k_normal, plans.shape, jnp.float32)
+      gauss = jnp.clip(gauss, -bound, bound)
       plans = jnp.where(t == 0, plans, gauss)
     losses = evaluate(plans)
     i = jnp.argmin(losses)
@@ -146,7 +150,7 @@ def _prepare(model, params, start, goal, config, costs, batched: bool):
   planner._check_params(model, params, one)
   terms, cost_args = planner._cost_parts(costs, config.mode)
   static = _Static(config.method, config.population, config.iterations, config.num_elites,
-                   config.eval_chunk, terms)
+                   config.eval_chunk, terms, config.clip_actions)
   return s, _hyper(config), cost_args, static
 
 
@@ -158,7 +162,9 @@ def from_plan_config(plan_config: PlanConfig, method: str = "cem",
   base = SamplingConfig(method=method, mode=plan_config.mode,
                         grasp_range=plan_config.grasp_range,
                         max_displacement=plan_config.max_displacement,
-                        one_hand_prob=plan_config.one_hand_prob)
+                        one_hand_prob=plan_config.one_hand_prob,
+                        clip_actions=plan_config.clip_actions,
+                        grasp_bound=plan_config.grasp_bound)
   return dataclasses.replace(base, **overrides)
 
 
