@@ -45,3 +45,11 @@ def in_range(obj: Any, field: str, lo: float, hi: float) -> None:
   v = getattr(obj, field)
   if not isinstance(v, (int, float)) or isinstance(v, bool) or not (lo <= v <= hi):
     raise ValueError(f"{_name(obj, field)} must lie in [{lo}, {hi}], got {v!r}")
+
+
+def not_above(obj: Any, field: str, bound: str, why: str = "") -> None:
+  """Raises ValueError if ``field`` exceeds the field ``bound`` (``why`` is appended)."""
+  v, b = getattr(obj, field), getattr(obj, bound)
+  if v > b:
+    raise ValueError(f"{_name(obj, field)} ({v}) exceeds {_name(obj, bound)} ({b})"
+                     + (f": {why}" if why else ""))

@@ -54,10 +54,7 @@ class AugmentConfig:
     v.integer_at_least(self, "failures_per_batch", 0)
     v.positive(self, "off_cloth_radius")
     v.integer_at_least(self, "num_candidates", 1)
-    if self.failures_per_batch > self.batch_size:
-      raise ValueError(
-          f"AugmentConfig.failures_per_batch ({self.failures_per_batch}) exceeds "
-          f"AugmentConfig.batch_size ({self.batch_size})")
+    v.not_above(self, "failures_per_batch", "batch_size")
     if (not isinstance(self.step_probs, tuple) or not self.step_probs or
         any(p < 0 for p in self.step_probs) or abs(sum(self.step_probs) - 1) > 1e-6):
       raise ValueError(f"AugmentConfig.step_probs must be a non-empty tuple of "

@@ -57,18 +57,14 @@ class PlanConfig:
     v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",
                "grasp_range", "max_displacement", "grasp_bound")
     v.non_negative(self, "length_penalty")
-    if self.grasp_range > self.grasp_bound:
-      raise ValueError(f"PlanConfig.grasp_range ({self.grasp_range}) exceeds "
-                       f"PlanConfig.grasp_bound ({self.grasp_bound}): initial plans "
-                       "would start outside the clipped domain")
+    v.not_above(self, "grasp_range", "grasp_bound",
+                "initial plans would start outside the clipped domain")
     v.in_range(self, "one_hand_prob", 0.0, 1.0)
     if self.eta_plus < 1:
       raise ValueError(f"PlanConfig.eta_plus must be >= 1, got {self.eta_plus}")
     if self.eta_minus >= 1:
       raise ValueError(f"PlanConfig.eta_minus must be < 1, got {self.eta_minus}")
-    if self.step_min > self.step_max:
-      raise ValueError(f"PlanConfig.step_min ({self.step_min}) exceeds PlanConfig.step_max "
-                       f"({self.step_max})")
+    v.not_above(self, "step_min", "step_max")
     if not self.step_min <= self.step_init <= self.step_max:
       raise ValueError(f"PlanConfig.step_init ({self.step_init}) must lie in "
                        f"[step_min, step_max] = [{self.step_min}, {self.step_max}]")
@@ -118,12 +114,8 @@ class SamplingConfig:
     v.in_range(self, "one_hand_prob", 0.0, 1.0)
     v.positive(self, "min_std", "grasp_range", "max_displacement", "grasp_bound")
     v.one_of(self, "clip_actions", (True, False))
-    if self.grasp_range > self.grasp_bound:
-      raise ValueError(f"SamplingConfig.grasp_range ({self.grasp_range}) exceeds "
-                       f"SamplingConfig.grasp_bound ({self.grasp_bound})")
-    if self.num_elites > self.population:
-      raise ValueError(f"SamplingConfig.num_elites ({self.num_elites}) exceeds "
-                       f"SamplingConfig.population ({self.population})")
+    v.not_above(self, "grasp_range", "grasp_bound")
+    v.not_above(self, "num_elites", "population")
 
   @property
   def evaluations(self) -> int:
