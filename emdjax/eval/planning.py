@@ -49,9 +49,10 @@ class KindResult:
   moved: np.ndarray | None = None
 
 
-def _moved(before: np.ndarray, after: np.ndarray) -> np.ndarray:
-  """[B] whether a simulator step changed each state."""
-  return np.any(np.asarray(before) != np.asarray(after), axis=(1, 2))
+def _step(batch_step: BatchStep, states: np.ndarray, actions) -> tuple[np.ndarray, np.ndarray]:
+  """One batched simulator step: (next states, [B] whether each state changed)."""
+  nxt = np.asarray(batch_step(states, np.asarray(actions, np.float32)), np.float32)
+  return nxt, np.any(nxt != states, axis=(1, 2))
 
 
 @functools.partial(jax.jit, static_argnums=1)
@@ -98,9 +99,8 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
         start_in, jnp.asarray(first))
     predicted.append(np.asarray(one_step)[:, 0])
     executed.append(first)
-    nxt = np.asarray(batch_step(states, first), np.float32)
-    moved.append(_moved(states, nxt))
-    states = nxt
+    states, changed = _step(batch_step, states, first)
+    moved.append(changed)
   achieved = np.asarray(observe_batch(jnp.asarray(states), score_config))
   goals = np.asarray(observe_batch(jnp.asarray(tasks.goal_vertices), score_config))
   return KindResult(errors=_errors(achieved, goals), achieved=achieved,
@@ -116,9 +116,8 @@ def execute_actions(tasks: tasks_lib.Tasks, actions: np.ndarray, batch_step: Bat
   states = np.asarray(tasks.start_vertices, np.float32)
   moved = []
   for t in range(actions.shape[1]):
-    nxt = np.asarray(batch_step(states, np.asarray(actions[:, t], np.float32)), np.float32)
-    moved.append(_moved(states, nxt))
-    states = nxt
+    states, changed = _step(batch_step, states, actions[:, t])
+    moved.append(changed)
   achieved = np.asarray(observe_batch(jnp.asarray(states), score_config))
   goals = np.asarray(observe_batch(jnp.asarray(tasks.goal_vertices), score_config))
   return KindResult(errors=_errors(achieved, goals), achieved=achieved,
