@@ -239,6 +239,23 @@ def failure_action(key: jax.Array, vertices: jax.typing.ArrayLike,
 # --------------------------------------------------------------------------- sampling
 
 
+def check_failure_radius(augment_config: config_lib.AugmentConfig, grasp_reach: float) -> None:
+  """Raises ValueError if a failure-to-grasp example could grasp in the simulator.
+
+  Args:
+    augment_config: its ``off_cloth_radius`` (a failure grasp point lies farther than
+      this from every mesh point) and ``failures``.
+    grasp_reach: the simulator's ``SimConfig.grasp_reach``: a grasp point within this
+      of a vertex grasps it (pick radius, or the snap radius where that is larger).
+  """
+  if augment_config.failures and augment_config.off_cloth_radius < grasp_reach:
+    raise ValueError(
+        f"AugmentConfig.off_cloth_radius ({augment_config.off_cloth_radius} m) is below the "
+        f"dataset simulator's grasp reach ({grasp_reach:.4g} m, SimConfig.grasp_reach): "
+        f"failure-to-grasp examples would grasp the cloth when executed; raise "
+        f"off_cloth_radius to at least {grasp_reach:.4g}")
+
+
 def _check_split(split: dataset.Split) -> tuple[int, int]:
   vertices, actions, hands = split.vertices, split.actions, split.hands
   if len(vertices.shape) != 4 or vertices.shape[-1] != 3:

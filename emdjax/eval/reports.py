@@ -80,8 +80,7 @@ def prediction_rows(results: dict, splits) -> list[list]:
 
 def sim_config(data: str) -> configs.SimConfig:
   """The ``SimConfig`` a dataset was generated with."""
-  d = dataset.load_meta(data)["sim_config"]
-  return configs.SimConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+  return configs.SimConfig.from_dict(dataset.load_meta(data)["sim_config"])
 
 
 def make_batch_step(data: str, backend: str, batch_size: int | None = None):

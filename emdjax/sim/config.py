@@ -96,6 +96,21 @@ class SimConfig:
     return min(self.spacing / 2 ** 0.5, 2 * self.pick_radius)
 
   @property
+  def grasp_reach(self) -> float:
+    """The farthest xy distance from a vertex at which a grasp point still grasps it
+    (directly or after snapping); a point farther from every vertex grasps nothing."""
+    return max(self.pick_radius, self.snap_radius)
+
+  @classmethod
+  def from_dict(cls, d: dict) -> "SimConfig":
+    """The config of a ``dataclasses.asdict`` dict read back from JSON (lists become
+    tuples); raises ValueError naming keys this version does not know."""
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+      raise ValueError(f"unknown SimConfig fields {unknown} (written by another version?)")
+    return cls(**{k: tuple(x) if isinstance(x, list) else x for k, x in d.items()})
+
+  @property
   def num_vertices(self) -> int:
     return self.grid * self.grid
 

@@ -424,7 +424,12 @@ def dataset_inputs(experiment: Experiment, data_dir: str,
   """
   from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
   from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  from emdjax.sim import config as sim_config_lib  # pylint: disable=g-import-not-at-top
   augment_config = augment_config or data_config.AugmentConfig()
+  sim = dataset.load_meta(data_dir).get("sim_config")  # absent in hand-made datasets
+  if sim is not None:
+    augment.check_failure_radius(augment_config,
+                                 sim_config_lib.SimConfig.from_dict(sim).grasp_reach)
   train_split = dataset.load(data_dir, "train")
   first = np.asarray(train_split.vertices[0, 0], np.float64)
   spacing = float(np.linalg.norm(first[1] - first[0]))
