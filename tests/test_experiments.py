@@ -202,3 +202,40 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   assert all(r["latency_ms"] > 0 and 1 <= r["iterations"] <= 100 for r in single)
   # Forward mode counts (1 + 6 n) / 2 times the FLOPs of reverse mode per iteration.
   assert single[1]["gflop_per_plan_max"] > 3 * single[0]["gflop_per_plan_max"]
+
+
+def test_solver_fidelity_writes_its_table_and_refuses_to_overwrite(tiny_data, tmp_path):
+  out = tmp_path / "fid"
+  _run("solver_fidelity.py", f"--data={tiny_data}", "--num=4", "--budgets=20:10,4:2",
+       f"--out={out}")
+  rows = _csv_rows(out / "solver_fidelity.csv")
+  assert rows[0][:2] == ["CG : line search", "binary error mean"]
+  assert [r[0] for r in rows[1:]] == ["20 : 10 (dataset)", "4 : 2"]
+  for r in rows[1:]:
+    mean, median, worst = (float(x) for x in r[1:4])
+    assert 0.0 <= median <= worst <= 1.0 and 0.0 <= mean <= worst
+    assert float(r[4]) >= 0 and int(r[5]) >= 0 and float(r[6]) > 0
+  md = (out / "solver_fidelity.md").read_text()
+  assert "Command: `python" in md and "solver_fidelity.py" in md
+  result = json.load(open(out / "solver_fidelity.json"))["results"]
+  assert set(result) == {"20:10", "4:2"} and result["4:2"]["transitions"] == 4
+  before = md
+  proc = _run("solver_fidelity.py", f"--data={tiny_data}", "--num=4", f"--out={out}",
+              check=False)
+  assert proc.returncode != 0 and "refusing to overwrite" in proc.stderr
+  assert (out / "solver_fidelity.md").read_text() == before
+  proc = _run("solver_fidelity.py", f"--data={tiny_data}", "--budgets=20", f"--out={out}_b",
+              check=False)
+  assert proc.returncode != 0 and "CG:line-search" in proc.stderr
+
+
+def test_fidelity_transitions_take_every_step_of_the_first_sequences(tiny_data):
+  from emdjax.sim import fidelity  # pylint: disable=g-import-not-at-top
+  t = fidelity.transitions(tiny_data, "test", 4)
+  s = dataset.load(tiny_data, "test")
+  assert t.before.shape == (4, 25, 3) and t.actions.shape == (4, 6) and t.sequences == 2
+  np.testing.assert_array_equal(t.before[3], s.vertices[1, 0])
+  np.testing.assert_array_equal(t.after[2], s.vertices[0, 3])
+  np.testing.assert_array_equal(t.actions[1], s.actions[0, 1])
+  with pytest.raises(ValueError, match="num must be in"):
+    fidelity.transitions(tiny_data, "test", 19)
