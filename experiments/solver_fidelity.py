@@ -8,7 +8,7 @@ of the dataset's ``SimConfig`` unchanged) and compared with the stored outcome:
       --budgets=20:10,10:5,40:20 --backend=cpu --out=experiments/results
 
 The dataset's own budget does not reproduce the stored outcomes exactly (float32
-storage, amplified by the chaotic cloth: ``emdjax/sim/fidelity.py``); its error is the
+storage, amplified by the chaotic cloth: ``emdjax/eval/fidelity.py``); its error is the
 floor a cheaper budget's error is judged against, and a stricter budget (40:20) shows
 whether converging the solver further moves the outcomes farther than that.
 Writes ``<stem>.md`` / ``<stem>.csv`` (command, device, versions first) and ``<stem>.json``.
@@ -24,8 +24,8 @@ from absl import app, flags
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from emdjax.eval import reports, tables  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.sim import backends, fidelity  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.eval import fidelity, reports, tables  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax.sim import backends  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 _DATA = flags.DEFINE_string("data", None, "Dataset directory.", required=True)
 _SPLIT = flags.DEFINE_enum("split", "test", ["train", "test", "validation"], "Split to rerun.")
@@ -52,10 +52,8 @@ def main(argv):
   del argv
   budgets = [parse_budget(b) for b in _BUDGETS.value]
   if not _OVERWRITE.value:  # before the simulations, not after them
-    existing = [p for ext in ("md", "csv", "json")
-                if os.path.exists(p := os.path.join(_OUT.value, f"{_STEM.value}.{ext}"))]
-    if existing:
-      raise FileExistsError(f"refusing to overwrite {existing}; pass --overwrite")
+    tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{ext}")
+                            for ext in ("md", "csv", "json")])
   base = reports.sim_config(_DATA.value)
   data = fidelity.transitions(_DATA.value, _SPLIT.value, _NUM.value)
   vc = fidelity.voxel_config_for(base)

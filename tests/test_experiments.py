@@ -230,7 +230,7 @@ def test_solver_fidelity_writes_its_table_and_refuses_to_overwrite(tiny_data, tm
 
 
 def test_fidelity_transitions_take_every_step_of_the_first_sequences(tiny_data):
-  from emdjax.sim import fidelity  # pylint: disable=g-import-not-at-top
+  from emdjax.eval import fidelity  # pylint: disable=g-import-not-at-top
   t = fidelity.transitions(tiny_data, "test", 4)
   s = dataset.load(tiny_data, "test")
   assert t.before.shape == (4, 25, 3) and t.actions.shape == (4, 6) and t.sequences == 2

@@ -97,6 +97,15 @@ def markdown(title: str, header: Sequence[str], rows: Sequence[Sequence[Any]],
   return buf.getvalue()
 
 
+def refuse_existing(paths: Sequence[str | os.PathLike]) -> None:
+  """Raises FileExistsError naming those of ``paths`` that exist (a launcher can call
+  it before its work, so that a refusal does not come after the work is done)."""
+  existing = [str(p) for p in paths if pathlib.Path(p).exists()]
+  if existing:
+    raise FileExistsError(f"refusing to overwrite {existing}; pass overwrite=True "
+                          "(launchers: --overwrite) to replace them")
+
+
 def write(out_dir: str | os.PathLike, stem: str, title: str, header: Sequence[str],
           rows: Sequence[Sequence[Any]], prov: Provenance, notes: Sequence[str] = (),
           overwrite: bool = False) -> list[pathlib.Path]:
@@ -109,10 +118,7 @@ def write(out_dir: str | os.PathLike, stem: str, title: str, header: Sequence[st
   out.mkdir(parents=True, exist_ok=True)
   paths = [out / f"{stem}.md", out / f"{stem}.csv"]
   if not overwrite:
-    existing = [str(p) for p in paths if p.exists()]
-    if existing:
-      raise FileExistsError(f"refusing to overwrite {existing}; pass overwrite=True "
-                            "(launchers: --overwrite) to replace them")
+    refuse_existing(paths)
   md_text = markdown(title, header, rows, prov, notes)
   csv_buf = io.StringIO()
   for line in prov.lines():
@@ -131,8 +137,8 @@ def write(out_dir: str | os.PathLike, stem: str, title: str, header: Sequence[st
 def write_json(path: str | os.PathLike, obj: Any, overwrite: bool = False) -> pathlib.Path:
   """Writes JSON atomically; refuses to replace an existing file unless ``overwrite``."""
   path = pathlib.Path(path)
-  if path.exists() and not overwrite:
-    raise FileExistsError(f"refusing to overwrite {path}; pass overwrite=True")
+  if not overwrite:
+    refuse_existing([path])
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_suffix(path.suffix + ".tmp")
   tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))

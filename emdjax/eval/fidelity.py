@@ -28,6 +28,8 @@ import numpy as np
 from emdjax.data import config as data_config
 from emdjax.data import dataset
 from emdjax.data import voxel
+from emdjax.eval import metrics
+from emdjax.eval import planning
 from emdjax.sim import backends
 from emdjax.sim.config import SimConfig
 
@@ -93,10 +95,9 @@ def compare(simulator: backends.Simulator, data: Transitions,
     diverged += int(np.sum(r.diverged))
     steps += int(np.sum(r.world_steps))
   out = np.concatenate(outs)
-  vox = jax.jit(jax.vmap(lambda v: voxel.voxelize(v, voxel_config)))
-  got = np.asarray(vox(out.astype(np.float32)))
-  want = np.asarray(vox(data.after.astype(np.float32)))
-  err = np.abs(got - want).reshape(n, -1).mean(axis=1)
+  got = planning.observe_batch(out.astype(np.float32), voxel_config)
+  want = planning.observe_batch(data.after.astype(np.float32), voxel_config)
+  err = np.asarray(jax.vmap(metrics.binary_error)(got, want), np.float64)
   rms = np.sqrt(np.mean(np.sum((out - data.after) ** 2, axis=-1), axis=-1))
   return {"transitions": n,
           "binary_error": {"mean": float(err.mean()), "median": float(np.median(err)),
