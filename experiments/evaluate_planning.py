@@ -35,6 +35,10 @@ _SEED = flags.DEFINE_integer("seed", 0, "Seed of task selection and planning.")
 _FIGURES = flags.DEFINE_integer("figures", 4, "Plan-row figures per run and kind (0: none).")
 _TIMES = flags.DEFINE_integer("time_plans", 20, "Plans timed per length for Table 5 (0: skip).")
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing files.")
+_GRASP = flags.DEFINE_float(
+    "grasp_on_cloth", 0.0, "Weight of the grasp-on-cloth cost (first step's grasps on "
+    "the observed cloth; beyond the paper) added to the planning loss; 0: the paper's "
+    "loss. Its rows are named '<run> +grasp'.")
 
 
 
@@ -45,7 +49,8 @@ def main(argv):
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   results, timing = reports.planning_report(
       _DATA.value, _RUNS.value, lambda e: _PLANNERS.value, _SPLITS.value, _PER_KIND.value,
-      _BASELINES.value, batch_step, _SEED.value, fig_dir, _FIGURES.value)
+      _BASELINES.value, batch_step, _SEED.value, fig_dir, _FIGURES.value,
+      grasp_on_cloth=_GRASP.value)
   times = (reports.plan_times(_RUNS.value, _DATA.value, lambda e: _PLANNERS.value,
                               count=_TIMES.value, seed=_SEED.value)
            if _TIMES.value and _RUNS.value else {})

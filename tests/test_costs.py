@@ -126,6 +126,36 @@ def test_region_terms():
                "occupancy_ratio": 0.75}
 
 
+def test_grasp_on_cloth_term():
+  start = np.zeros((4, 4, 2))
+  start[0:2, 0:2, 1] = 1  # occupied columns: centres x, y in {-0.75, -0.25}
+  term = costs.grasp_on_cloth(GRID["shape"], GRID["half_extent"])  # radius 0.25
+  # g1 = (0.5, -0.25) is 0.75 from the nearest centre (-0.25, -0.25): (0.75 - 0.25)^2;
+  # g2 = (-0.3, -0.7) is inside an occupied column's circle: 0. Step 1 is not constrained.
+  plan = [[0.5, -0.25, -0.3, -0.7, 0.0, 0.0], [0.9, 0.9, 0.9, 0.9, 0.0, 0.0]]
+  ctx = _ctx(plan, start=start)
+  assert _value(term, ctx) == pytest.approx(0.25, abs=1e-6)
+  # The gradient pulls g1 towards the cloth (-x) and leaves g2 and step 1 alone.
+  grad = jax.grad(lambda a: term.fn(_ctx(a, start=start), term.data))(
+      jnp.asarray(plan, jnp.float32))
+  assert float(grad[0, 0]) == pytest.approx(2 * 0.5, abs=1e-5)
+  assert np.all(np.asarray(grad)[0, 1:] == 0) and np.all(np.asarray(grad)[1] == 0)
+  # A larger radius reaches g1; a step the plan does not use costs nothing.
+  wide = costs.grasp_on_cloth(GRID["shape"], GRID["half_extent"], radius=0.8)
+  assert _value(wide, ctx) == 0.0
+  unused = _ctx(plan, start=start, steps=jnp.asarray([0.0, 1.0]))
+  assert _value(term, unused) == 0.0
+  # No cloth in view: 0, with a finite gradient.
+  empty = np.zeros((4, 4, 2))
+  assert _value(term, _ctx(plan, start=empty)) == 0.0
+  g = jax.grad(lambda a: term.fn(_ctx(a, start=empty), term.data))(jnp.asarray(plan, jnp.float32))
+  assert np.all(np.isfinite(np.asarray(g)))
+  with pytest.raises(ValueError, match="radius must be"):
+    costs.grasp_on_cloth(GRID["shape"], radius=-0.1)
+  with pytest.raises(ValueError, match="shape must be"):
+    costs.grasp_on_cloth((4, 4))
+
+
 # --------------------------------------------- a region goal on a toy fold model
 
 VOX = (32, 32, 16)
@@ -225,6 +255,28 @@ def test_region_goal_solved_on_a_toy_fold_model():
   vals = costs.values(terms, ctx)
   assert set(vals) == {"outside_region", "keep_occupancy"}
   assert float(r.loss) == pytest.approx(sum(float(v) for v in vals.values()), rel=1e-4)
+
+
+def test_grasp_on_cloth_moves_planned_grasps_onto_the_cloth():
+  # The toy M reads only the displacement, so state matching leaves the grasp points
+  # where the random initial plans put them (uniform in [-0.7, 0.7]^2, mostly off the
+  # 0.6 m cloth); with the term every instance's grasps end on an occupied column.
+  start = _observe(_cloth())
+  term = costs.grasp_on_cloth(VOX)
+  config = PlanConfig(num_instances=8, max_iterations=100, patience=25)
+  key = jax.random.key(3)
+
+  def off(plans):
+    ctx = [costs.Context(p, jnp.zeros(3), jnp.asarray(start), jnp.asarray(start))
+           for p in plans]
+    return np.asarray([float(term.fn(c, term.data)) > 0 for c in ctx])
+
+  paper = planner.plan(MODEL, {}, start, start, 1, key, config)
+  assert off(paper.instance_plans).sum() >= 4
+  r = planner.plan(MODEL, {}, start, start, 1, key, config,
+                   costs=costs.default_costs("latent") + (term,))
+  assert not off(r.instance_plans).any()
+  np.testing.assert_allclose(np.asarray(r.instance_losses), 0.0, atol=1e-6)
 
 
 def test_plan_auto_masks_unused_steps_in_the_frame():

@@ -112,6 +112,19 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   assert set(plan) == {"C4", "do nothing"}
   assert set(plan["C4"]) == {"1-0", "1-1", "1-2", "2-0", "2-1", "3-0"}
   assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4"].values())
+  # The grasp-on-cloth cost gets its own rows; a negative weight is refused up front.
+  _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}", "--planners=latent",
+       "--splits=test", "--per_kind=1", "--baselines=", "--figures=0", "--time_plans=0",
+       "--grasp_on_cloth=5", "--stem=table4g", f"--out={out}")
+  plan = json.load(open(out / "table4g.json"))["results"]["test"]
+  assert set(plan) == {"C4 +grasp"}
+  assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4 +grasp"].values())
+  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "evaluate_planning.py"),
+                         f"--data={tiny_data}", f"--runs={run}", "--grasp_on_cloth=-1",
+                         "--stem=table4bad", f"--out={out}"],
+                        cwd=ROOT, capture_output=True, text=True, timeout=600)
+  assert proc.returncode != 0 and "grasp_on_cloth must be a finite weight" in proc.stderr
+  assert not (out / "table4bad.md").exists()
 
 
 def test_view_plan_renders_headless(tiny_data, tmp_path):

@@ -68,7 +68,8 @@ def _errors(achieved: np.ndarray, goals: np.ndarray) -> np.ndarray:
 
 def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchStep,
                       voxel_config: data_config.VoxelConfig,
-                      plan_config: plan_config_lib.PlanConfig, key: jax.Array) -> KindResult:
+                      plan_config: plan_config_lib.PlanConfig, key: jax.Array, *,
+                      costs=None) -> KindResult:
   """Algorithm 2 for K tasks of one type, side by side.
 
   Args:
@@ -78,6 +79,8 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
     voxel_config: what the network sees (``occlusion`` applies to its inputs only).
     plan_config: planner settings (``mode`` picks latent or voxel planning).
     key: planning key; round ``t`` uses ``fold_in(key, t)``, task ``k`` a split of it.
+    costs: optional planning cost terms (``planner.plan_batch``'s ``costs``; default:
+      the paper's state matching for ``plan_config.mode``).
   """
   n = int(tasks.actions.shape[1])
   score_config = dataclasses.replace(voxel_config, occlusion=False)
@@ -89,7 +92,8 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
     keys = jax.random.split(rng.step_key(key, t), k)
     start_in = observe_batch(jnp.asarray(states), voxel_config)
     t0 = time.perf_counter()
-    result = planner.plan_batch(model, params, start_in, goal_in, n - t, keys, plan_config)
+    result = planner.plan_batch(model, params, start_in, goal_in, n - t, keys, plan_config,
+                                costs=costs)
     jax.block_until_ready(result.plan)
     plan_seconds += time.perf_counter() - t0
     first = np.asarray(result.plan[:, 0])

@@ -7,6 +7,7 @@ and ``experiments/ablation.py`` (each a thin launcher over these functions).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import time
 
@@ -19,6 +20,7 @@ from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
 from emdjax.eval import figures, paper, planning, prediction, runs, tables
 from emdjax.model import emd
+from emdjax.plan import costs as costs_lib
 
 # ------------------------------------------------------------------- Table 3
 
@@ -93,16 +95,21 @@ def make_batch_step(data: str, backend: str, batch_size: int | None = None):
 
 def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, baselines,
                     batch_step, seed: int, figure_dir: str | None = None,
-                    num_figures: int = 0, log=print) -> tuple[dict, dict]:
+                    num_figures: int = 0, log=print,
+                    grasp_on_cloth: float = 0.0) -> tuple[dict, dict]:
   """Closed-loop planning of every run with its planners, and the baselines.
 
   Args:
     planners_for: ``f(experiment) -> list of modes`` ("latent", "voxel").
+    grasp_on_cloth: weight of ``costs.grasp_on_cloth`` added to the paper's planning
+      loss (0: the paper's loss alone); its rows are named ``<row> +grasp``.
 
   Returns:
     ``({split: {row: {kind: summary}}}, {row: {kind: planning seconds per task}})``;
     voxel-planner rows are named ``<config>*`` as in the paper.
   """
+  if not (math.isfinite(grasp_on_cloth) and grasp_on_cloth >= 0):
+    raise ValueError(f"grasp_on_cloth must be a finite weight >= 0, got {grasp_on_cloth!r}")
   loaded = [runs.load_run(w) for w in workdirs]
   labels = _labels([l[0] for l in loaded])
   voxel_config = loaded[0][0].voxel if loaded else configs.VoxelConfig()
@@ -130,11 +137,12 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
             planning.execute_actions(tasks, np.asarray(tasks.actions), batch_step, voxel_config))
       for label, model, (exp, params, _) in zip(labels, models, loaded):
         for mode in planners_for(exp):
-          row = label + ("*" if mode == "voxel" else "")
+          row = label + ("*" if mode == "voxel" else "") + (" +grasp" if grasp_on_cloth else "")
           out = planning.closed_loop_batch(
               model, params, tasks, batch_step, exp.voxel,
               dataclasses.replace(exp.plan, mode=mode),
-              rng.step_key(rng.stream(seed, "plan"), 10 * n + i))
+              rng.step_key(rng.stream(seed, "plan"), 10 * n + i),
+              costs=_planning_costs(mode, exp.voxel, grasp_on_cloth))
           res.setdefault(row, {})[kind] = planning.summarize(out)
           timing.setdefault(row, {})[kind] = out.plan_seconds / max(k, 1)
           if figure_dir and num_figures and split == splits[0]:
@@ -142,6 +150,14 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
       log(f"[{split} {kind}] {k} tasks in {time.perf_counter() - t0:.1f}s: " + ", ".join(
           f"{name} {r[kind]['mean']:.4f}" for name, r in res.items() if kind in r))
   return results, timing
+
+
+def _planning_costs(mode: str, voxel_config, grasp_on_cloth: float):
+  """The paper's loss for ``mode``, plus the grasp-on-cloth term when its weight is set."""
+  if not grasp_on_cloth:
+    return None
+  return costs_lib.default_costs(mode) + (costs_lib.grasp_on_cloth(
+      voxel_config.shape, voxel_config.half_extent, weight=grasp_on_cloth),)
 
 
 def _plan_figures(figure_dir, row, kind, exp, tasks, out, num):

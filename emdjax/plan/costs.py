@@ -27,6 +27,8 @@ Terms here:
   reach_box: grasp points inside the robot's reach (squared hinge, metres^2).
   desk: place points (grasp + displacement) on the desk (squared hinge).
   hand_distance: the two hands at most ``max_distance`` apart (squared hinge).
+  grasp_on_cloth: the first step's grasp points on an occupied column of the observed
+    start state (squared hinge of the distance to the nearest one; beyond the paper).
 """
 
 from __future__ import annotations
@@ -261,6 +263,50 @@ def hand_distance(max_distance, weight=1.0, eps: float = 1e-8) -> Cost:
   return Cost(hand_distance_cost, weight,
               (jnp.asarray(max_distance, jnp.float32), jnp.asarray(eps, jnp.float32)),
               "hand_distance")
+
+
+def grasp_on_cloth_cost(ctx: Context, data) -> jax.Array:
+  """``sum_hand relu(dist(g_hand, occupied) - radius)^2`` for the first step, m^2.
+
+  ``dist`` is the xy distance from a grasp point of ``actions[0]`` (the step applied to
+  the observed start, in its frame) to the nearest centre of an occupied column of
+  ``ctx.start`` (some voxel of it >= 0.5). Only the first step is constrained: later
+  steps act on predicted states, and closed-loop planning (Algorithm 2) replans on
+  each observed state before its step is executed. A start with no occupied voxel
+  costs 0. ``data`` is ``(cx [X], cy [Y], radius)`` (``grasp_on_cloth``).
+  """
+  cx, cy, radius = data
+  occupied = jnp.max(ctx.start, axis=-1) >= 0.5  # [X, Y]
+  g = ctx.actions[0, :4].reshape(2, 2)
+  d2 = (jnp.square(g[:, 0, None, None] - cx[None, :, None]) +
+        jnp.square(g[:, 1, None, None] - cy[None, None, :]))  # [2 hands, X, Y]
+  # A finite fill, not inf: the min's gradient must stay finite when nothing is occupied.
+  nearest = jnp.min(jnp.where(occupied[None], d2, 1e6), axis=(1, 2))
+  dist = jnp.sqrt(nearest + 1e-12)
+  cost = ctx.steps[0] * jnp.sum(jnp.square(jax.nn.relu(dist - radius)))
+  return jnp.where(jnp.any(occupied), cost, 0.0)
+
+
+def grasp_on_cloth(shape: tuple[int, int, int], half_extent: float = 1.0,
+                   weight=1.0, radius: float | None = None) -> Cost:
+  """The term ``grasp_on_cloth_cost`` for the voxel viewport ``shape``/``half_extent``.
+
+  Args:
+    shape, half_extent: the voxel viewport (``VoxelConfig`` fields).
+    weight: the term's weight (per m^2 of squared violation).
+    radius: metres from an occupied column's centre that count as on the cloth
+      (default: half a voxel's width, the column's inscribed circle).
+  """
+  if len(tuple(shape)) != 3:
+    raise ValueError(f"shape must be (X, Y, Z), got {shape!r}")
+  if radius is None:
+    radius = half_extent / shape[0]
+  if not (np.isfinite(radius) and radius >= 0):
+    raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
+  cx, cy, _ = voxel_centres(tuple(shape), half_extent, 1.0)
+  return Cost(grasp_on_cloth_cost, weight,
+              (jnp.asarray(cx), jnp.asarray(cy), jnp.asarray(radius, jnp.float32)),
+              "grasp_on_cloth")
 
 
 # ----------------------------------------------------------------- regions
