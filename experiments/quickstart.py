@@ -99,8 +99,11 @@ def main(argv):
                           batch.s_after, np.asarray(rec), np.asarray(pred), batch.action)
 
   # 4. Closed-loop planning in the simulator.
+  # Plans are made on the wrapped voxel view: grasps reach the cloth at their nearest
+  # periodic image (reports.make_batch_step's default, BUILD_NOTES "Session 11").
   batch_step = backends.make_batch_step_fn(backends.make_simulator(sim_config, "cpu"),
-                                          strict=False)
+                                          strict=False,
+                                          grasp_period=2 * exp.voxel.half_extent)
   all_tasks = tasks_lib.planning_tasks(test, kinds=((1, 0), (1, 1), (2, 0)),
                                        per_kind=_TASKS.value,
                                        key=rng.step_key(rng.stream(_SEED.value, "eval"), 0))

@@ -157,5 +157,14 @@ if [ -f experiments/region_goal.py ] && [ "$(left)" -gt 60 ]; then
      > "$WORK/results/region_goal.log" 2>&1
   log "region goal rc=$?"
 fi
+if [ "$(left)" -gt 90 ]; then
+  log "evaluate planning with the grasp-on-cloth cost (weight ${GRASP_W:-10})"
+  python3 experiments/evaluate_planning.py --data="$DATA" --runs="$WORK/runs/C4" \
+     --planners=latent --splits=test --per_kind="$PER_KIND" --backend=mjx \
+     --batch_size="$PER_KIND" --baselines=nothing --time_plans=0 --figures=2 \
+     --grasp_on_cloth="${GRASP_W:-10}" --stem=table4_grasp --out="$WORK/results" \
+     > "$WORK/results/eval_planning_grasp.log" 2>&1
+  log "evaluate planning with grasp rc=$?"
+fi
 log "done"
 touch "$WORK/DONE"

@@ -141,6 +141,38 @@ def test_snap_keeps_vertex_grasps_and_far_points():
                               CFG.snap_radius).any()
 
 
+def test_unwrap_grasps_reaches_the_cloth_past_the_viewport():
+  # The flat cloth shifted by +1.3 m in x spans [0.6, 2.0]: the 2 m viewport shows its
+  # part beyond x = 1 wrapped to [-1.0, 0.0), so x = -0.6 is the image of x = 1.4.
+  flat = cloth.flat_vertices(CFG) + np.array([1.3, 0.0, 0.0])
+  a = np.array([[-0.6, 0.2, 0.8, -0.35, 0.1, 0.0],   # g1 wrapped, g2 on the cloth
+                [-0.3, 0.0, -0.3, 0.0, 0.0, 0.0]])   # x = -0.3: the image of 1.7
+  x = np.stack([flat, flat])
+  out = manip.unwrap_grasps(x, a, 2.0)
+  np.testing.assert_allclose(out[0], [1.4, 0.2, 0.8, -0.35, 0.1, 0.0], atol=1e-12)
+  np.testing.assert_allclose(out[1], [1.7, 0.0, 1.7, 0.0, 0.0, 0.0], atol=1e-12)
+  assert manip.grasp_mask(x, out, CFG.pick_radius, CFG.snap_radius).any(axis=1).all()
+  assert not manip.grasp_mask(x[:1], a[:1, [0, 1, 0, 1, 4, 5]], CFG.pick_radius,
+                              CFG.snap_radius).any()
+  # y wraps too; a grasp already nearest its cloth (every generator grasp) is kept.
+  up = cloth.flat_vertices(CFG) + np.array([0.0, -1.5, 0.0])
+  out = manip.unwrap_grasps(up[None], np.array([[0.1, 0.6, 0.1, -1.5, 0.0, 0.0]]), 2.0)
+  np.testing.assert_allclose(out[0, :4], [0.1, -1.4, 0.1, -1.5], atol=1e-12)
+  with pytest.raises(ValueError, match="period must be"):
+    manip.unwrap_grasps(x, a, 0.0)
+
+
+def test_batch_step_grasps_the_wrapped_view(tiny_sim):
+  flat = cloth.flat_vertices(TINY) + np.array([1.3, 0.0, 0.0])
+  a = np.array([[-0.7, 0.0, -0.7, 0.0, -0.3, 0.0]], np.float32)  # the image of x = 1.3
+  plain = backends.make_batch_step_fn(tiny_sim)(flat[None], a)
+  np.testing.assert_allclose(plain, flat[None], atol=1e-6)  # grasps nothing
+  moved = backends.make_batch_step_fn(tiny_sim, grasp_period=2.0)(flat[None], a)
+  assert np.abs(moved - flat[None]).max() > 0.1
+  with pytest.raises(ValueError, match="grasp_period must be"):
+    backends.make_batch_step_fn(tiny_sim, grasp_period=-1.0)
+
+
 def test_snap_radius():
   assert CFG.grasp_snap and CFG.snap_radius == pytest.approx(0.07 / np.sqrt(2))
   assert SimConfig(grasp_snap=False).snap_radius == 0.0

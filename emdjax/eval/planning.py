@@ -147,10 +147,15 @@ def random_actions(key: jax.Array, k: int, n: int,
   return np.stack([np.asarray(planner.initial_plans(kk, n, one)[0]) for kk in keys])
 
 
-def summarize(result: KindResult) -> dict[str, float]:
+def summarize(result: KindResult) -> dict:
   """Mean, std, median and count of a kind's binary errors, and (for executed
-  actions) ``grasp_rate``: the share of executed actions that moved the cloth."""
-  out = metrics.summarize(result.errors)
+  actions) ``grasp_rate``: the share of executed actions that moved the cloth.
+
+  ``errors`` keeps every task's error (in task order, the same tasks for every row of
+  a table), so two rows can be compared task by task (paired differences).
+  """
+  out: dict = metrics.summarize(result.errors)
   if result.moved is not None and result.moved.size:
     out["grasp_rate"] = float(np.mean(result.moved))
+  out["errors"] = [float(e) for e in np.asarray(result.errors, np.float64)]
   return out

@@ -79,18 +79,27 @@ def prediction_rows(results: dict, splits) -> list[list]:
 
 # ---------------------------------------------------------------- Tables 4, 6
 
+# The period of the default voxel viewport's wrap in x and y (metres).
+GRASP_PERIOD = 2.0 * data_config.VoxelConfig().half_extent
+
 
 def sim_config(data: str) -> configs.SimConfig:
   """The ``SimConfig`` a dataset was generated with."""
   return configs.SimConfig.from_dict(dataset.load_meta(data)["sim_config"])
 
 
-def make_batch_step(data: str, backend: str, batch_size: int | None = None):
+def make_batch_step(data: str, backend: str, batch_size: int | None = None,
+                    grasp_period: float | None = GRASP_PERIOD):
   """The dataset's own simulator, batched, returning states in the network's frame;
-  a diverged world is scored as it ends (with a warning), not fatal to the table."""
+  a diverged world is scored as it ends (with a warning), not fatal to the table.
+
+  Plans are made on the wrapped voxel view, so by default a grasp point grasps the
+  cloth at its periodic image nearest the cloth (``GRASP_PERIOD``, the default
+  viewport; None: as given, the behaviour before session 11).
+  """
   from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
   sim = backends.make_simulator(sim_config(data), backend, batch_size=batch_size)
-  return backends.make_batch_step_fn(sim, strict=False)
+  return backends.make_batch_step_fn(sim, strict=False, grasp_period=grasp_period)
 
 
 def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, baselines,

@@ -773,7 +773,8 @@ def shift_to_next_frame(settled: np.ndarray, actions: np.ndarray,
   return settled - shift
 
 
-def make_batch_step_fn(simulator: Simulator, strict: bool = True
+def make_batch_step_fn(simulator: Simulator, strict: bool = True,
+                       grasp_period: float | None = None
                        ) -> Callable[[Any, Any], np.ndarray]:
   """``step(vertices [B, V, 3], actions [B, 6]) -> next [B, V, 3]`` (network frames).
 
@@ -783,11 +784,18 @@ def make_batch_step_fn(simulator: Simulator, strict: bool = True
       generation, tests). With ``strict=False`` (executing plans for evaluation, where
       a planner may propose wild actions) a diverged world keeps its simulated state
       when that is finite, or its input state otherwise, and a warning names them.
+    grasp_period: executing plans made on the wrapped voxel view: each grasp point
+      first moves to its periodic image nearest the cloth (``manip.unwrap_grasps``;
+      the viewport's ``2 * half_extent``). None: grasp points are taken as given.
   """
+  if grasp_period is not None and not (np.isfinite(grasp_period) and grasp_period > 0):
+    raise ValueError(f"grasp_period must be a finite number > 0 or None, got {grasp_period!r}")
 
   def step(vertices, actions) -> np.ndarray:
     a = manip.check_actions(actions)
     x = np.asarray(vertices, np.float64)
+    if grasp_period is not None:
+      a = manip.unwrap_grasps(x, a, grasp_period)
     result = simulator.simulate(x, a)
     bad = np.nonzero(result.diverged)[0]
     if bad.size and strict:

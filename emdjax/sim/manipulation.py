@@ -86,6 +86,39 @@ def snap_points(vertices: np.ndarray, points: np.ndarray, snap_radius: float) ->
   return np.where(close[:, None], near_xy, points)
 
 
+def unwrap_grasps(vertices: np.ndarray, actions: np.ndarray, period: float) -> np.ndarray:
+  """Moves each grasp point to its periodic image nearest the cloth.
+
+  The network's voxel view wraps x and y with ``period`` (the viewport, 2 m by
+  default), the table does not: a cloth that drifted past the viewport's edge is seen
+  (and grasped by a planner) at its wrapped image. Each grasp point ``g`` moves by the
+  multiple of ``period`` (per axis) that puts it nearest, in xy, to the vertex closest
+  to it in the periodic metric, so a grasp on the wrapped view grasps the cloth there.
+  A point already nearest to the cloth (every generator grasp) stays where it is; the
+  displacement is unchanged.
+
+  Args:
+    vertices: [B, V, 3] metres, the frame of the actions.
+    actions: [B, 6] ``(g1x, g1y, g2x, g2y, dx, dy)``.
+    period: metres, > 0.
+
+  Returns:
+    [B, 6] float64 actions.
+  """
+  if not (np.isfinite(period) and period > 0):
+    raise ValueError(f"period must be a finite number > 0, got {period!r}")
+  xy = np.asarray(vertices, np.float64)[..., :2]
+  out = np.array(actions, np.float64)
+  for h in (0, 2):
+    g = out[:, h:h + 2]
+    diff = xy - g[:, None, :]  # [B, V, 2]
+    wrapped = diff - period * np.round(diff / period)
+    nearest = np.argmin(np.sum(np.square(wrapped), axis=-1), axis=1)
+    take = lambda a: np.take_along_axis(a, nearest[:, None, None], axis=1)[:, 0]
+    out[:, h:h + 2] = g + (take(diff) - take(wrapped))  # a multiple of period per axis
+  return out
+
+
 def grasp_mask(vertices: np.ndarray, actions: np.ndarray, pick_radius: float,
                snap_radius: float = 0.0) -> np.ndarray:
   """Which vertices each action pins.
