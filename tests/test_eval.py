@@ -123,3 +123,47 @@ def test_planning_rows_add_the_grasp_rate_where_actions_ran():
   row = by[("C4", "grasp_rate")]
   assert row[3] == "0.2500" and row[4] == "-"  # ours, and no paper number beside it
   assert by[("C4", "mean")][4] == f"{paper.TABLE4['test']['C4']['1-0']['mean']:.4f}"
+
+
+def _table4(rows: dict, seed=0, dataset="/d") -> dict:
+  return {"provenance": {"seeds": [seed], "extra": {"dataset": dataset}},
+          "results": {"test": {name: {kind: {"errors": errs} for kind, errs in kinds.items()}
+                               for name, kinds in rows.items()}}}
+
+
+def test_paired_compare_against_hand_computed_values():
+  from emdjax.eval import paired
+  a = _table4({"C4": {"1-0": [0.1, 0.2, 0.3], "2-0": [0.5]}})
+  b = _table4({"C4 +grasp": {"1-0": [0.05, 0.2, 0.4], "2-0": [0.4]}})
+  s = paired.compare(a, "C4", b, "C4 +grasp")
+  assert [(r["split"], r["kind"], r["n"]) for r in s] == [("test", "1-0", 3), ("test", "2-0", 1),
+                                                          ("all", "all", 4)]
+  d = np.array([-0.05, 0.0, 0.1])
+  assert s[0]["diff_mean"] == pytest.approx(d.mean())
+  assert s[0]["diff_se"] == pytest.approx(d.std(ddof=1) / np.sqrt(3))
+  assert (s[0]["b_better"], s[0]["ties"]) == (1, 1)
+  assert s[0]["a_mean"] == pytest.approx(0.2) and s[0]["b_mean"] == pytest.approx(0.65 / 3)
+  assert np.isnan(s[1]["diff_se"]) and s[1]["b_better"] == 1
+  assert s[2]["diff_mean"] == pytest.approx((d.sum() - 0.1) / 4)
+  # Two rows of one table need no provenance check.
+  both = _table4({"x": {"1-0": [0.1, 0.2]}, "y": {"1-0": [0.2, 0.2]}})
+  assert paired.compare(both, "x", both, "y")[0]["diff_mean"] == pytest.approx(0.05)
+
+
+def test_paired_compare_refuses_unpaired_rows():
+  from emdjax.eval import paired
+  a = _table4({"C4": {"1-0": [0.1, 0.2]}})
+  with pytest.raises(ValueError, match="no row 'C5'.*'C4'"):
+    paired.compare(a, "C5", a, "C4")
+  with pytest.raises(ValueError, match="different seeds"):
+    paired.compare(a, "C4", _table4({"C4": {"1-0": [0.1, 0.2]}}, seed=1), "C4")
+  with pytest.raises(ValueError, match="different datasets"):
+    paired.compare(a, "C4", _table4({"C4": {"1-0": [0.1, 0.2]}}, dataset="/e"), "C4")
+  with pytest.raises(ValueError, match="2 vs 3 tasks"):
+    paired.compare(a, "C4", _table4({"C4": {"1-0": [0.1, 0.2, 0.3]}}), "C4")
+  old = {"provenance": a["provenance"],
+         "results": {"test": {"C4": {"1-0": {"mean": 0.1, "n": 2}}}}}
+  with pytest.raises(ValueError, match="no per-task errors"):
+    paired.compare(a, "C4", old, "C4")
+  with pytest.raises(ValueError, match="share no split and kind"):
+    paired.compare(a, "C4", _table4({"C4": {"3-0": [0.1]}}), "C4")

@@ -119,12 +119,20 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   plan = json.load(open(out / "table4g.json"))["results"]["test"]
   assert set(plan) == {"C4 +grasp"}
   assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4 +grasp"].values())
-  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "evaluate_planning.py"),
-                         f"--data={tiny_data}", f"--runs={run}", "--grasp_on_cloth=-1",
-                         "--stem=table4bad", f"--out={out}"],
-                        cwd=ROOT, capture_output=True, text=True, timeout=600)
+  proc = _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}",
+              "--grasp_on_cloth=-1", "--stem=table4bad", f"--out={out}", check=False)
   assert proc.returncode != 0 and "grasp_on_cloth must be a finite weight" in proc.stderr
   assert not (out / "table4bad.md").exists()
+  # The two tables score the same tasks: their rows compare task by task.
+  _run("compare_rows.py", f"--a={out / 'table4.json'}", "--a_row=C4",
+       f"--b={out / 'table4g.json'}", "--b_row=C4 +grasp", f"--out={out}")
+  rows = _csv_rows(out / "paired.csv")
+  assert rows[0][:3] == ["split", "kind", "tasks"]
+  assert [r[1] for r in rows[1:]] == ["1-0", "1-1", "1-2", "2-0", "2-1", "3-0", "all"]
+  assert rows[-1][2] == "6" and abs(float(rows[-1][5])) <= 1.0
+  proc = _run("compare_rows.py", f"--a={out / 'table4.json'}", "--a_row=C9", "--b_row=C4",
+              f"--out={out}", "--stem=paired_bad", check=False)
+  assert proc.returncode != 0 and "no row 'C9'" in proc.stderr
 
 
 def test_view_plan_renders_headless(tiny_data, tmp_path):

@@ -171,7 +171,8 @@ def _planning_costs(mode: str, voxel_config, grasp_on_cloth: float):
 
 def _plan_figures(figure_dir, row, kind, exp, tasks, out, num):
   m = min(num, len(out.errors))
-  tag = row.replace("*", "star")
+  # File-name safe: "C4*" -> "C4star", "C4 +grasp" -> "C4_grasp".
+  tag = "_".join(row.replace("*", "star").replace("+", " ").split())
   figures.plan_rows(os.path.join(figure_dir, f"plans_{tag}_{kind}.png"),
                     np.asarray(planning.observe_batch(tasks.start_vertices[:m], exp.voxel)),
                     np.asarray(planning.observe_batch(tasks.goal_vertices[:m], exp.voxel)),
