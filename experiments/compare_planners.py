@@ -62,17 +62,21 @@ _OUT = flags.DEFINE_string("out", "experiments/results", "Output directory.")
 _STEM = flags.DEFINE_string("stem", "compare_planners", "File name stem.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of task selection and planning.")
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing files.")
+_GRASP = flags.DEFINE_float(
+    "grasp_on_cloth", 0.0, "Weight of the grasp-on-cloth cost added to every planner's "
+    "loss (as evaluate_planning.py's flag; 0: the paper's loss). Rows get ' +grasp'.")
 
 HEADER = ["split", "planner", "kind", "mean", "std", "median", "ms per plan (per task)",
           "s per batched round", "evaluations per plan", "tasks"]
 LABELS = {"irprop": "iRprop-", "cem": "CEM", "random": "random shooting"}
 
 
-def _planner_fn(name: str, model, params, plan_config):
+def _planner_fn(name: str, model, params, plan_config, costs=None):
   """``(starts, goals, m, keys) -> PlanResult`` and a function of it giving evaluations."""
   if name == "irprop":
     def fn(starts, goals, m, keys):
-      return planner.plan_batch(model, params, starts, goals, m, keys, plan_config)
+      return planner.plan_batch(model, params, starts, goals, m, keys, plan_config,
+                                costs=costs)
     per = plan_config.num_instances
     return fn, lambda its: f"{float(np.mean(its)) * per:.0f} fwd+bwd"
   if name in ("cem", "random"):
@@ -81,13 +85,15 @@ def _planner_fn(name: str, model, params, plan_config):
         num_elites=min(_ELITES.value, _POPULATION.value), eval_chunk=_CHUNK.value)
 
     def fn(starts, goals, m, keys):
-      return sampling.sample_plan_batch(model, params, starts, goals, m, keys, config)
+      return sampling.sample_plan_batch(model, params, starts, goals, m, keys, config,
+                                        costs=costs)
     return fn, lambda its: f"{config.evaluations} fwd"
   raise ValueError(f"--planners: unknown planner {name!r}; known: irprop, cem, random")
 
 
-def _row_name(run_label: str, planner_name: str, mode: str) -> str:
-  return f"{run_label} {LABELS[planner_name]}" + ("*" if mode == "voxel" else "")
+def _row_name(run_label: str, planner_name: str, mode: str, grasp: bool = False) -> str:
+  return (f"{run_label} {LABELS[planner_name]}" + ("*" if mode == "voxel" else "") +
+          (" +grasp" if grasp else ""))
 
 
 def _summary_cells(errors, seconds_per_task, round_seconds, evals, k):
@@ -103,19 +109,13 @@ def _kinds() -> tuple[tuple[int, int], ...]:
     raise ValueError(f"--kinds must be n-i pairs like 1-0,2-1, got {_KINDS.value}") from e
 
 
-def _refuse_existing(out: str, stem: str) -> None:
-  """Fails before any work when the outputs exist (tables.write would, but at the end)."""
-  existing = [p for p in (os.path.join(out, f"{stem}.{e}") for e in ("md", "csv", "json"))
-              if os.path.exists(p)]
-  if existing:
-    raise FileExistsError(f"refusing to overwrite {existing}; pass --overwrite to replace them")
-
-
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  if not _OVERWRITE.value:
-    _refuse_existing(_OUT.value, _STEM.value)
+  if not _OVERWRITE.value:  # before any work (tables.write would, but at the end)
+    tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{e}")
+                            for e in ("md", "csv", "json")])
+  reports.check_grasp_weight(_GRASP.value)
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   loaded = [runs.load_run(w) for w in _RUNS.value]
   labels = [exp.name for exp, _, _ in loaded]
@@ -136,9 +136,10 @@ def main(argv):
       plan_config = dataclasses.replace(exp.plan, mode=mode)
       observe = functools.partial(planning.observe_batch, voxel_config=exp.voxel)
       score_config = dataclasses.replace(exp.voxel, occlusion=False)
+      costs = reports.planning_costs(mode, exp.voxel, _GRASP.value)
       for name in _PLANNERS.value:
-        fn, evals_of = _planner_fn(name, model, params, plan_config)
-        row = _row_name(label, name, mode)
+        fn, evals_of = _planner_fn(name, model, params, plan_config, costs)
+        row = _row_name(label, name, mode, bool(_GRASP.value))
         warm: set = set()
         for (n, i), tasks in all_tasks.items():
           t0 = time.perf_counter()

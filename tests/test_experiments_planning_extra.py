@@ -68,6 +68,11 @@ def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):  # no
   assert float(by[("do nothing", "all")][3]) == pytest.approx(np.mean(nothing), abs=1e-4)
   with pytest.raises(AssertionError, match="refusing to overwrite"):
     _run("compare_planners.py", *args)
+  # The grasp-on-cloth cost goes to every planner; its rows are marked.
+  _run("compare_planners.py", *args[:-1], "--planners=irprop,cem", "--kinds=1-0",
+       "--grasp_on_cloth=5", "--do_nothing=false", "--stem=grasp", f"--out={out}")
+  got = {r[1] for r in _csv_rows(out / "grasp.csv")[1:]}
+  assert got == {"C4 iRprop- +grasp", "C4 CEM +grasp"}
 
 
 def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_path):  # noqa: F811

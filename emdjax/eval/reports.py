@@ -117,8 +117,7 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
     ``({split: {row: {kind: summary}}}, {row: {kind: planning seconds per task}})``;
     voxel-planner rows are named ``<config>*`` as in the paper.
   """
-  if not (math.isfinite(grasp_on_cloth) and grasp_on_cloth >= 0):
-    raise ValueError(f"grasp_on_cloth must be a finite weight >= 0, got {grasp_on_cloth!r}")
+  check_grasp_weight(grasp_on_cloth)
   loaded = [runs.load_run(w) for w in workdirs]
   labels = _labels([l[0] for l in loaded])
   voxel_config = loaded[0][0].voxel if loaded else configs.VoxelConfig()
@@ -151,7 +150,7 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
               model, params, tasks, batch_step, exp.voxel,
               dataclasses.replace(exp.plan, mode=mode),
               rng.step_key(rng.stream(seed, "plan"), 10 * n + i),
-              costs=_planning_costs(mode, exp.voxel, grasp_on_cloth))
+              costs=planning_costs(mode, exp.voxel, grasp_on_cloth))
           res.setdefault(row, {})[kind] = planning.summarize(out)
           timing.setdefault(row, {})[kind] = out.plan_seconds / max(k, 1)
           if figure_dir and num_figures and split == splits[0]:
@@ -161,8 +160,16 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
   return results, timing
 
 
-def _planning_costs(mode: str, voxel_config, grasp_on_cloth: float):
-  """The paper's loss for ``mode``, plus the grasp-on-cloth term when its weight is set."""
+def check_grasp_weight(grasp_on_cloth: float) -> None:
+  """Raises ValueError unless the grasp-on-cloth weight is finite and >= 0."""
+  if not (math.isfinite(grasp_on_cloth) and grasp_on_cloth >= 0):
+    raise ValueError(f"grasp_on_cloth must be a finite weight >= 0, got {grasp_on_cloth!r}")
+
+
+def planning_costs(mode: str, voxel_config, grasp_on_cloth: float):
+  """The paper's loss for ``mode``, plus ``costs.grasp_on_cloth`` with weight
+  ``grasp_on_cloth`` when that is non-zero; None (the planners' default) otherwise."""
+  check_grasp_weight(grasp_on_cloth)
   if not grasp_on_cloth:
     return None
   return costs_lib.default_costs(mode) + (costs_lib.grasp_on_cloth(
