@@ -30,10 +30,9 @@ def _rows(table: dict, row: str, name: str) -> dict:
 
 def _same_tasks(a: dict, b: dict) -> None:
   pa, pb = a.get("provenance", {}), b.get("provenance", {})
-  for key in ("seeds",):
-    if pa.get(key) != pb.get(key):
-      raise ValueError(f"the tables were made with different {key} ({pa.get(key)} vs "
-                       f"{pb.get(key)}): their tasks differ")
+  if pa.get("seeds") != pb.get("seeds"):
+    raise ValueError(f"the tables were made with different seeds ({pa.get('seeds')} vs "
+                     f"{pb.get('seeds')}): their tasks differ")
   da, db = pa.get("extra", {}).get("dataset"), pb.get("extra", {}).get("dataset")
   if da != db:
     raise ValueError(f"the tables were made on different datasets ({da} vs {db})")
