@@ -121,6 +121,8 @@ def main(argv):
   labels = [exp.name for exp, _, _ in loaded]
   if len(set(labels)) != len(labels):
     labels = [f"{exp.name}/s{exp.train.seed}" for exp, _, _ in loaded]
+  for label, (exp, _, _) in zip(labels, loaded):
+    reports.check_grasp_period(batch_step, exp, label)
   results, rows = {}, []
   for split in _SPLITS.value:
     # All six kinds are drawn (as evaluate_planning does), so a kind's tasks do not

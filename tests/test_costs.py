@@ -130,16 +130,24 @@ def test_grasp_on_cloth_term():
   start = np.zeros((4, 4, 2))
   start[0:2, 0:2, 1] = 1  # occupied columns: centres x, y in {-0.75, -0.25}
   term = costs.grasp_on_cloth(GRID["shape"], GRID["half_extent"])  # radius 0.25
-  # g1 = (0.5, -0.25) is 0.75 from the nearest centre (-0.25, -0.25): (0.75 - 0.25)^2;
-  # g2 = (-0.3, -0.7) is inside an occupied column's circle: 0. Step 1 is not constrained.
-  plan = [[0.5, -0.25, -0.3, -0.7, 0.0, 0.0], [0.9, 0.9, 0.9, 0.9, 0.0, 0.0]]
+  # g1 = (0.4, -0.25) is 0.65 from the nearest centre (-0.25, -0.25) (the periodic image
+  # of (-0.75, -0.25) is 0.85 away): (0.65 - 0.25)^2; g2 = (-0.3, -0.7) is inside an
+  # occupied column's circle: 0. Step 1 is not constrained.
+  plan = [[0.4, -0.25, -0.3, -0.7, 0.0, 0.0], [0.9, 0.9, 0.9, 0.9, 0.0, 0.0]]
   ctx = _ctx(plan, start=start)
-  assert _value(term, ctx) == pytest.approx(0.25, abs=1e-6)
+  assert _value(term, ctx) == pytest.approx(0.16, abs=1e-6)
   # The gradient pulls g1 towards the cloth (-x) and leaves g2 and step 1 alone.
-  grad = jax.grad(lambda a: term.fn(_ctx(a, start=start), term.data))(
-      jnp.asarray(plan, jnp.float32))
-  assert float(grad[0, 0]) == pytest.approx(2 * 0.5, abs=1e-5)
-  assert np.all(np.asarray(grad)[0, 1:] == 0) and np.all(np.asarray(grad)[1] == 0)
+  grad_of = lambda p: np.asarray(jax.grad(lambda a: term.fn(_ctx(a, start=start), term.data))(
+      jnp.asarray(p, jnp.float32)))
+  grad = grad_of(plan)
+  assert float(grad[0, 0]) == pytest.approx(2 * 0.4, abs=1e-5)
+  assert np.all(grad[0, 1:] == 0) and np.all(grad[1] == 0)
+  # Distances are periodic (period 2 half_extent = 2 m), as the voxel view and
+  # execution (manipulation.unwrap_grasps) are: g1 = (0.9, -0.25) is 0.35 from the
+  # image of (-0.75, -0.25) at (1.25, -0.25), so (0.35 - 0.25)^2, pulled towards +x.
+  edge = [[0.9, -0.25, -0.3, -0.7, 0.0, 0.0]] + plan[1:]
+  assert _value(term, _ctx(edge, start=start)) == pytest.approx(0.01, abs=1e-6)
+  assert float(grad_of(edge)[0, 0]) == pytest.approx(-2 * 0.1, abs=1e-5)
   # A larger radius reaches g1; a step the plan does not use costs nothing.
   wide = costs.grasp_on_cloth(GRID["shape"], GRID["half_extent"], radius=0.8)
   assert _value(wide, ctx) == 0.0

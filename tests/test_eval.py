@@ -167,3 +167,19 @@ def test_paired_compare_refuses_unpaired_rows():
     paired.compare(a, "C4", old, "C4")
   with pytest.raises(ValueError, match="share no split and kind"):
     paired.compare(a, "C4", _table4({"C4": {"3-0": [0.1]}}), "C4")
+
+
+def test_grasp_period_must_match_each_runs_viewport():
+  import dataclasses  # pylint: disable=g-import-not-at-top
+  from emdjax import configs  # pylint: disable=g-import-not-at-top
+  from emdjax.eval import reports  # pylint: disable=g-import-not-at-top
+  from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
+  exp = configs.experiment("C4")  # half extent 1 m: period 2 m
+  step = backends.make_batch_step_fn(None, grasp_period=2.0)  # the simulator is not called
+  reports.check_grasp_period(step, exp, "C4")
+  narrow = dataclasses.replace(exp, voxel=dataclasses.replace(exp.voxel, half_extent=0.5))
+  with pytest.raises(ValueError, match=r"run C4 .* half extent 0.5 m \(period 1.0 m\).*period 2.0 m"):
+    reports.check_grasp_period(step, narrow, "C4")
+  # Not unwrapping, or a plain callable: nothing to check.
+  reports.check_grasp_period(backends.make_batch_step_fn(None, grasp_period=None), narrow, "C4")
+  reports.check_grasp_period(lambda v, a: v, narrow, "C4")

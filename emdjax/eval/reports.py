@@ -102,6 +102,20 @@ def make_batch_step(data: str, backend: str, batch_size: int | None = None,
   return backends.make_batch_step_fn(sim, strict=False, grasp_period=grasp_period)
 
 
+def check_grasp_period(batch_step, exp, label: str) -> None:
+  """Refuses a run whose voxel viewport wraps with another period than the one the
+  simulator step unwraps grasps with (``make_batch_step(grasp_period=)``): its plans
+  would grasp at the wrong periodic image. A step without that attribute (a plain
+  callable) or with ``grasp_period=None`` is not checked."""
+  period = getattr(batch_step, "grasp_period", None)
+  want = 2.0 * exp.voxel.half_extent
+  if period is not None and not math.isclose(period, want, rel_tol=1e-9):
+    raise ValueError(
+        f"run {label} views a voxel viewport of half extent {exp.voxel.half_extent} m "
+        f"(period {want} m), but the simulator step unwraps grasp points with period "
+        f"{period} m; make it with reports.make_batch_step(..., grasp_period={want})")
+
+
 def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, baselines,
                     batch_step, seed: int, figure_dir: str | None = None,
                     num_figures: int = 0, log=print,
@@ -121,6 +135,8 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
   loaded = [runs.load_run(w) for w in workdirs]
   labels = _labels([l[0] for l in loaded])
   voxel_config = loaded[0][0].voxel if loaded else configs.VoxelConfig()
+  for label, (exp, _, _) in zip(labels, loaded):
+    check_grasp_period(batch_step, exp, label)
   models = [emd.make_model(exp.model) for exp, _, _ in loaded]
   results: dict = {}
   timing: dict = {}

@@ -270,16 +270,20 @@ def grasp_on_cloth_cost(ctx: Context, data) -> jax.Array:
 
   ``dist`` is the xy distance from a grasp point of ``actions[0]`` (the step applied to
   the observed start, in its frame) to the nearest centre of an occupied column of
-  ``ctx.start`` (some voxel of it >= 0.5). Only the first step is constrained: later
-  steps act on predicted states, and closed-loop planning (Algorithm 2) replans on
-  each observed state before its step is executed. A start with no occupied voxel
-  costs 0. ``data`` is ``(cx [X], cy [Y], radius)`` (``grasp_on_cloth``).
+  ``ctx.start`` (some voxel of it >= 0.5), measured periodically with the viewport's
+  period ``2 half_extent`` in x and y: the voxel view wraps (the paper's periodic voxel
+  space), and execution moves each grasp to its periodic image nearest the cloth
+  (``manipulation.unwrap_grasps``), so a grasp at one edge of the view lies on a cloth
+  seen at the opposite edge. Only the first step is constrained: later steps act on
+  predicted states, and closed-loop planning (Algorithm 2) replans on each observed
+  state before its step is executed. A start with no occupied voxel costs 0. ``data``
+  is ``(cx [X], cy [Y], radius, half_extent)`` (``grasp_on_cloth``).
   """
-  cx, cy, radius = data
+  cx, cy, radius, half = data
   occupied = jnp.max(ctx.start, axis=-1) >= 0.5  # [X, Y]
   g = ctx.actions[0, :4].reshape(2, 2)
-  d2 = (jnp.square(g[:, 0, None, None] - cx[None, :, None]) +
-        jnp.square(g[:, 1, None, None] - cy[None, None, :]))  # [2 hands, X, Y]
+  d2 = (jnp.square(_wrap(g[:, 0, None, None] - cx[None, :, None], half)) +
+        jnp.square(_wrap(g[:, 1, None, None] - cy[None, None, :], half)))  # [2 hands, X, Y]
   # A finite fill, not inf: the min's gradient must stay finite when nothing is occupied.
   nearest = jnp.min(jnp.where(occupied[None], d2, 1e6), axis=(1, 2))
   dist = jnp.sqrt(nearest + 1e-12)
@@ -305,7 +309,8 @@ def grasp_on_cloth(shape: tuple[int, int, int], half_extent: float = 1.0,
     raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
   cx, cy, _ = voxel_centres(tuple(shape), half_extent, 1.0)
   return Cost(grasp_on_cloth_cost, weight,
-              (jnp.asarray(cx), jnp.asarray(cy), jnp.asarray(radius, jnp.float32)),
+              (jnp.asarray(cx), jnp.asarray(cy), jnp.asarray(radius, jnp.float32),
+               jnp.asarray(half_extent, jnp.float32)),
               "grasp_on_cloth")
 
 

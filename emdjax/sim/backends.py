@@ -809,6 +809,7 @@ def make_batch_step_fn(simulator: Simulator, strict: bool = True,
                     f"input state", RuntimeWarning, stacklevel=2)
     return out.astype(np.float32)
 
+  step.grasp_period = grasp_period  # read by reports.check_grasp_period
   return step
 
 
