@@ -210,6 +210,9 @@ _PLAN_LENGTHS = flags.DEFINE_list("plan_lengths", ["1", "2", "3"], "plan: plan l
 _PLAN_BATCH = flags.DEFINE_list("plan_batch", ["64", "256"], "plan: tasks per plan_batch call")
 _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode "
                           "(default: the configuration's)")
+_PLAN_BUDGETS = flags.DEFINE_list("plan_budgets", [], "plan: search budgets "
+                                  "INSTANCESxITERATIONS to time (default: the config's, "
+                                  "the paper's 10x100)")
 _PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
 _PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patience (default: "
                                  "the configuration's; = max iterations times a full search)")
@@ -420,6 +423,7 @@ def plan_task() -> list[dict]:
   import jax  # pylint: disable=g-import-not-at-top
   from emdjax import configs, rng  # pylint: disable=g-import-not-at-top
   from emdjax.model import emd  # pylint: disable=g-import-not-at-top
+  from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top
   from emdjax.plan import planner  # pylint: disable=g-import-not-at-top
   if _WORKDIR.value:
     from emdjax.eval import runs  # pylint: disable=g-import-not-at-top
@@ -435,9 +439,10 @@ def plan_task() -> list[dict]:
   key = rng.stream(_SEED.value, "plan")
   rows = []
   base = pc
-  for n, grad_mode, cd in itertools.product(map(int, _PLAN_LENGTHS.value), _GRAD_MODE.value,
-                                            _COMPUTE_DTYPE.value):
-    pc = dataclasses.replace(base, grad_mode=grad_mode)
+  budgets = _PLAN_BUDGETS.value or [plan_config.budget_name(base)]
+  for n, budget, grad_mode, cd in itertools.product(map(int, _PLAN_LENGTHS.value), budgets,
+                                                    _GRAD_MODE.value, _COMPUTE_DTYPE.value):
+    pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode)
     model = emd.make_model(dataclasses.replace(e.model, compute_dtype=cd))
     flops = planner.plan_flops(e.model, n, pc)
     start, goal = jax.device_put(vox()), jax.device_put(vox())
@@ -447,7 +452,7 @@ def plan_task() -> list[dict]:
     iters = int(planner.plan(model, params, start, goal, n, key, pc).iterations)
     lat = float(np.median(times))
     rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "grad_mode": grad_mode,
-                 "compute_dtype": cd, "n": n, "tasks": 1,
+                 "budget": plan_config.budget_name(pc), "compute_dtype": cd, "n": n, "tasks": 1,
                  "first_call_s": first, "latency_ms": 1e3 * lat,
                  "latency_std_ms": 1e3 * float(np.std(times)), "iterations": iters,
                  "gflop_per_plan_max": flops.max_total / 1e9,
@@ -461,7 +466,8 @@ def plan_task() -> list[dict]:
           pc).plan, _REPEATS.value)
       wall = float(np.median(times))
       rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode,
-                   "grad_mode": grad_mode, "compute_dtype": cd, "n": n,
+                   "grad_mode": grad_mode, "budget": plan_config.budget_name(pc),
+                   "compute_dtype": cd, "n": n,
                    "tasks": b, "first_call_s": first, "plans_per_s": b / wall,
                    "gflop_per_plan_max": flops.max_total / 1e9,
                    "achieved_tflops": b * flops.max_total / wall / 1e12,

@@ -19,6 +19,7 @@ import os
 from absl import app, flags, logging
 
 from emdjax.eval import reports, tables
+from emdjax.plan import config as plan_config
 
 _DATA = flags.DEFINE_string("data", None, "Dataset directory.", required=True)
 _RUNS = flags.DEFINE_list("runs", [], "Training workdirs to evaluate.")
@@ -40,19 +41,29 @@ _GRASP = flags.DEFINE_float(
     "the observed cloth; beyond the paper) added to the planning loss; 0: the paper's "
     "loss. Its rows are named '<run> +grasp'.")
 
+_BUDGET = flags.DEFINE_string(
+    "plan_budget", None, "Search budget INSTANCESxITERATIONS replacing each run's (the "
+    "paper's 10x100), e.g. 10x40; its rows are named '<run> @IxT' "
+    "(experiments/search_budget.py measures what a budget costs through the model).")
+
+_WARM = flags.DEFINE_bool(
+    "warm_start", False, "Closed-loop replanning starts one search instance from the "
+    "rest of the previous round's plan (beyond the paper); rows '<run> +warm'.")
 
 
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
+  if _BUDGET.value is not None:  # a bad spec fails here, before any work
+    plan_config.parse_budget(_BUDGET.value)
   fig_dir = os.path.join(_OUT.value, "figures") if _FIGURES.value else None
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   results, timing = reports.planning_report(
       _DATA.value, _RUNS.value, lambda e: _PLANNERS.value, _SPLITS.value, _PER_KIND.value,
       _BASELINES.value, batch_step, _SEED.value, fig_dir, _FIGURES.value,
-      grasp_on_cloth=_GRASP.value)
+      grasp_on_cloth=_GRASP.value, plan_budget=_BUDGET.value, warm_start=_WARM.value)
   times = (reports.plan_times(_RUNS.value, _DATA.value, lambda e: _PLANNERS.value,
-                              count=_TIMES.value, seed=_SEED.value)
+                              count=_TIMES.value, seed=_SEED.value, plan_budget=_BUDGET.value)
            if _TIMES.value and _RUNS.value else {})
   prov = tables.provenance([_SEED.value], extra={"dataset": os.path.abspath(_DATA.value),
                                                  "simulator": _BACKEND.value})

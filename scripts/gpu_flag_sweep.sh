@@ -10,9 +10,16 @@ cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 PER_RUN_S=${PER_RUN_S:-60}
 DEST=${DEST:-}
-FLAG_SETS=${FLAG_SETS:-"default|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL --xla_gpu_graph_min_graph_size=1|--xla_gpu_enable_command_buffer="}
+# Defaults: XLA's own flags, and Triton GEMM fusion for every GEMM (it can fuse M's
+# bias + tanh + residual and their backward into the GEMM kernels: fewer launches). The
+# command-buffer variants left planning as fast and made training slower on an H100
+# (BUILD_NOTES.md, session 5):
+#   FLAG_SETS="default|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+FLAG_SETS=${FLAG_SETS:-"default|--xla_gpu_triton_gemm_any=true"}
 TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2"}
-PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse,forward"}
+# The paper's search budget and two shorter ones (experiments/search_budget.py measures
+# what they cost in plan quality).
+PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse,forward --plan_budgets=10x100,10x50,10x40"}
 out=${DEST:+$DEST/flag_sweep.jsonl}
 IFS='|' read -r -a sets <<< "$FLAG_SETS"
 for f in "${sets[@]}"; do

@@ -5,7 +5,8 @@
 #   2. train C4 until the deadline leaves only the evaluation time (clean stop:
 #      validated and checkpointed, resumable); its best checkpoint goes to export/ckpt,
 #   3. Table 3 (prediction), Tables 4/5 (closed-loop planning executed in MJX, plan
-#      times), then, while time is left, the planner comparison and the region goal.
+#      times), then, while time is left, the planner comparison, the region goal, the
+#      grasp-on-cloth rows and the search-budget table (plan quality and GPU latency).
 # Usage (from the repo root, with mujoco/mjx/warp importable):
 #   DEADLINE_S=1400 WORK=/tmp/emdjax_gpu scripts/gpu_pipeline.sh
 # Everything goes to $WORK (logs, dataset, run, results/, export/); $WORK/DONE marks
@@ -165,6 +166,13 @@ if [ "$(left)" -gt 90 ]; then
      --grasp_on_cloth="${GRASP_W:-10}" --stem=table4_grasp --out="$WORK/results" \
      > "$WORK/results/eval_planning_grasp.log" 2>&1
   log "evaluate planning with grasp rc=$?"
+fi
+if [ -f experiments/search_budget.py ] && [ "$(left)" -gt 120 ]; then
+  log "search budget (plan quality vs iRprop- instances x iterations, GPU latency)"
+  python3 experiments/search_budget.py --data="$DATA" --run="$WORK/runs/C4" \
+     --budgets=10x100,10x50,10x40 --kinds=1-0,2-0,3-0 --per_kind="$PER_KIND" \
+     --time_plans=10 --out="$WORK/results" > "$WORK/results/search_budget.log" 2>&1
+  log "search budget rc=$?"
 fi
 log "done"
 touch "$WORK/DONE"

@@ -165,3 +165,39 @@ def test_closed_loop_batch_with_any_planner():
   execute.closed_loop_batch(plan_fn, starts, goals, 2, jax.random.key(0), batch_step,
                             observe, warm=warm)
   assert calls == [2, 1]  # already warm: no untimed calls
+
+
+@pytest.mark.parametrize("warm_start", [False, True])
+def test_evaluation_closed_loop_warm_start_passes_the_rest_of_the_plan(monkeypatch, warm_start):
+  import dataclasses  # pylint: disable=g-import-not-at-top
+  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  from emdjax.data import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
+  from emdjax.eval import planning  # pylint: disable=g-import-not-at-top
+  moves = [((0.3, -0.2), (0.1, 0.2), (-0.1, 0.1)), ((-0.4, 0.1), (0.2, 0.3), (0.1, 0.0))]
+  starts = np.stack([_cloth(), _cloth()])
+  goal_vertices = np.stack([_cloth(*np.sum(m, axis=0)) for m in moves])
+  tasks = tasks_lib.Tasks(starts, goal_vertices, np.zeros((2, 3, 6), np.float32),
+                          np.arange(2, dtype=np.int32))
+  seen, real = [], planner.plan_batch
+
+  def spy(*args, warm_plans=None, **kwargs):
+    out = real(*args, warm_plans=warm_plans, **kwargs)
+    seen.append((None if warm_plans is None else np.asarray(warm_plans), np.asarray(out.plan)))
+    return out
+
+  monkeypatch.setattr(planner, "plan_batch", spy)
+
+  def batch_step(vertices, actions):
+    return np.stack([_step(v, a) for v, a in zip(vertices, actions)])
+
+  cfg = dataclasses.replace(CFG, warm_start=warm_start)
+  res = planning.closed_loop_batch(MODEL, PARAMS, tasks, batch_step, data_config.VoxelConfig(),
+                                   cfg, jax.random.key(0))
+  assert [p.shape[1] for _, p in seen] == [3, 2, 1]
+  assert seen[0][0] is None
+  for t in (1, 2):
+    if warm_start:  # round t starts from round t-1's plan less its executed first step
+      np.testing.assert_array_equal(seen[t][0], seen[t - 1][1][:, 1:])
+    else:
+      assert seen[t][0] is None
+  assert res.errors.shape == (2,) and np.all(res.errors < 0.01)

@@ -112,20 +112,24 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   assert set(plan) == {"C4", "do nothing"}
   assert set(plan["C4"]) == {"1-0", "1-1", "1-2", "2-0", "2-1", "3-0"}
   assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4"].values())
-  # The grasp-on-cloth cost gets its own rows; a negative weight is refused up front.
+  # The grasp-on-cloth cost and a search budget get their own rows; a negative weight
+  # or a bad budget is refused up front.
   _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}", "--planners=latent",
        "--splits=test", "--per_kind=1", "--baselines=", "--figures=0", "--time_plans=0",
-       "--grasp_on_cloth=5", "--stem=table4g", f"--out={out}")
+       "--grasp_on_cloth=5", "--plan_budget=3x4", "--warm_start", "--stem=table4g",
+       f"--out={out}")
   plan = json.load(open(out / "table4g.json"))["results"]["test"]
-  assert set(plan) == {"C4 +grasp"}
-  assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4 +grasp"].values())
-  proc = _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}",
-              "--grasp_on_cloth=-1", "--stem=table4bad", f"--out={out}", check=False)
-  assert proc.returncode != 0 and "grasp_on_cloth must be a finite weight" in proc.stderr
-  assert not (out / "table4bad.md").exists()
+  assert set(plan) == {"C4 +grasp +warm @3x4"}
+  assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4 +grasp +warm @3x4"].values())
+  for flag, msg in (("--grasp_on_cloth=-1", "grasp_on_cloth must be a finite weight"),
+                    ("--plan_budget=3by4", "INSTANCESxITERATIONS, e.g. 10x100, got '3by4'")):
+    proc = _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}", flag,
+                "--stem=table4bad", f"--out={out}", check=False)
+    assert proc.returncode != 0 and msg in proc.stderr
+    assert not (out / "table4bad.md").exists()
   # The two tables score the same tasks: their rows compare task by task.
   _run("compare_rows.py", f"--a={out / 'table4.json'}", "--a_row=C4",
-       f"--b={out / 'table4g.json'}", "--b_row=C4 +grasp", f"--out={out}")
+       f"--b={out / 'table4g.json'}", "--b_row=C4 +grasp +warm @3x4", f"--out={out}")
   rows = _csv_rows(out / "paired.csv")
   assert rows[0][:3] == ["split", "kind", "tasks"]
   assert [r[1] for r in rows[1:]] == ["1-0", "1-1", "1-2", "2-0", "2-1", "3-0", "all"]
@@ -221,6 +225,7 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
       ("plan_batch", "forward")]
   single = [r for r in rows if r["task"] == "plan"]
   assert all(r["latency_ms"] > 0 and 1 <= r["iterations"] <= 100 for r in single)
+  assert {r["budget"] for r in rows} == {"10x100"}  # the config's (the paper's) budget
   # Forward mode counts (1 + 6 n) / 2 times the FLOPs of reverse mode per iteration.
   assert single[1]["gflop_per_plan_max"] > 3 * single[0]["gflop_per_plan_max"]
 

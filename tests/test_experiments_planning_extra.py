@@ -99,3 +99,54 @@ def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_
                              atol=1e-5)
   with open(out / "region_goal.png", "rb") as f:
     assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def lively_run(tmp_path_factory, tiny_run):
+  """tiny_run with E's and M's weights scaled up: at the paper's init a tiny net's
+  discretized latents are all 0, and so is every plan's loss."""
+  from emdjax.train import checkpoint as ckpt  # pylint: disable=g-import-not-at-top
+  from emdjax.eval import runs  # pylint: disable=g-import-not-at-top
+  exp, params, _ = runs.load_run(tiny_run)
+  params = {**params, "encoder": jax.tree.map(lambda x: 20 * x, params["encoder"]),
+            "manipulator": jax.tree.map(lambda x: 20 * x, params["manipulator"])}
+  run = str(tmp_path_factory.mktemp("runs") / "C4_lively")
+  ckpt.save(run, "best", 0, {"params": params}, {
+      "experiment": exp.name, "config": dataclasses.asdict(exp), "seed": 0, "step": 0})
+  return run
+
+
+def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_run, tmp_path):  # noqa: F811
+  out = tmp_path / "budget"
+  args = [f"--data={tiny_data}", f"--run={lively_run}", "--splits=test", "--per_kind=1",
+          "--kinds=1-0,2-0", "--budgets=10x6,10x2,3x6", "--time_plans=1", f"--out={out}"]
+  _run("search_budget.py", *args)
+  md = (out / "search_budget.md").read_text()
+  assert "Command: `python" in md and "search_budget.py" in md and "Device: cpu" in md
+  rows = _csv_rows(out / "search_budget.csv")
+  assert rows[0][:4] == ["split", "kind", "budget", "loss"]
+  by = {(r[1], r[2]): r for r in rows[1:]}
+  assert set(by) == {(k, b) for k in ("1-0", "2-0", "all") for b in ("10x6", "10x2", "3x6")}
+  for k in ("1-0", "2-0", "all"):  # the reference against itself
+    assert by[(k, "10x6")][4:7] == ["1.0000", "0.000", "1.00"]
+  for k in ("1-0", "2-0"):
+    assert float(by[(k, "10x6")][7]) == 6 and float(by[(k, "10x2")][7]) == 2
+    assert float(by[(k, "10x6")][9]) > 0  # timed
+  # A FLOP count grows with the iterations (and the plan length).
+  assert float(by[("1-0", "10x6")][8]) > float(by[("1-0", "10x2")][8])
+  assert float(by[("2-0", "10x6")][8]) > float(by[("1-0", "10x6")][8])
+  # 10x2 is the first 2 iterations of 10x6's searches (same keys, same instances): its
+  # best loss can only be the same or worse, task by task.
+  res = json.load(open(out / "search_budget.json"))["results"]["test"]
+  for k in ("1-0", "2-0"):
+    ref, short = np.asarray(res[k]["10x6"]["losses"]), np.asarray(res[k]["10x2"]["losses"])
+    assert np.all(short >= ref) and np.all(np.isfinite(ref)) and np.all(ref > 0)
+    assert res[k]["10x2"]["ratio"] >= 1.0
+  with pytest.raises(AssertionError, match="refusing to overwrite"):
+    _run("search_budget.py", *args)
+  bad = _run("search_budget.py", *args[:-2], "--budgets=10x6,ten", f"--out={tmp_path / 'b'}",
+             check=False)
+  assert bad.returncode != 0 and "INSTANCESxITERATIONS, e.g. 10x100, got 'ten'" in bad.stderr
+  bad = _run("search_budget.py", *args[:4], "--kinds=4-0", f"--out={tmp_path / 'b'}",
+             check=False)
+  assert bad.returncode != 0 and "are not Table 4 types" in bad.stderr

@@ -429,3 +429,38 @@ class TestBadInput:
           jax.random.key(0), 3), FAST)
     with pytest.raises(ValueError, match="starts must be voxels"):
       planner.plan_batch(MODEL, PARAMS, self.start, self.goal, 1, jax.random.key(0), FAST)
+
+
+def test_search_budgets_parse_and_apply():
+  from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top
+  assert plan_config.parse_budget("10x100") == (10, 100)
+  assert plan_config.parse_budget(" 20X40 ") == (20, 40)
+  pc = plan_config.with_budget(PlanConfig(eta_plus=1.2), "3x7")
+  assert (pc.num_instances, pc.max_iterations, pc.eta_plus) == (3, 7, 1.2)
+  assert plan_config.budget_name(PlanConfig()) == "10x100"  # the paper's
+  for bad in ("10", "10x", "x5", "10x5x2", "ax5", "1.5x4"):
+    with pytest.raises(ValueError, match="INSTANCESxITERATIONS"):
+      plan_config.parse_budget(bad)
+  with pytest.raises(ValueError, match=">= 1 instance"):
+    plan_config.parse_budget("0x5")
+
+
+def test_plan_batch_warm_plans_start_instance_zero():
+  tasks = [_task(s, _true_actions(s, 2)) for s in range(3)]
+  starts = np.stack([t[0] for t in tasks])
+  goals = np.stack([t[1] for t in tasks])
+  true = np.stack([_true_actions(s, 2) for s in range(3)]).astype(np.float32)
+  keys = jax.random.split(jax.random.key(0), 3)
+  cold = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST)
+  warm = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST, warm_plans=true)
+  # Instance 0's first evaluated plan is the warm one (the true actions: loss ~0); the
+  # other instances start from the same draws as without it.
+  assert np.all(np.asarray(warm.losses[:, 0, 0]) < 1e-8)
+  assert np.all(np.asarray(cold.losses[:, 0, 0]) > 1e-4)
+  np.testing.assert_array_equal(warm.losses[:, 1:, 0], cold.losses[:, 1:, 0])
+  assert np.all(np.asarray(warm.loss) <= np.asarray(cold.loss))
+  with pytest.raises(ValueError, match=r"warm_plans must have shape \[B=3, n=2, 6\]"):
+    planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST, warm_plans=true[:, :1])
+  with pytest.raises(ValueError, match="warm_plans contains non-finite"):
+    planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST,
+                       warm_plans=np.full_like(true, np.nan))

@@ -77,7 +77,9 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
     tasks: start/goal vertices of K tasks with plan length n = ``tasks.actions.shape[1]``.
     batch_step: the simulator, batched, returning states in the network's next frame.
     voxel_config: what the network sees (``occlusion`` applies to its inputs only).
-    plan_config: planner settings (``mode`` picks latent or voxel planning).
+    plan_config: planner settings (``mode`` picks latent or voxel planning;
+      ``warm_start``: rounds after the first start one instance from the rest of the
+      previous round's plan).
     key: planning key; round ``t`` uses ``fold_in(key, t)``, task ``k`` a split of it.
     costs: optional planning cost terms (``planner.plan_batch``'s ``costs``; default:
       the paper's state matching for ``plan_config.mode``).
@@ -88,13 +90,16 @@ def closed_loop_batch(model, params, tasks: tasks_lib.Tasks, batch_step: BatchSt
   goal_in = observe_batch(jnp.asarray(tasks.goal_vertices), voxel_config)
   k = states.shape[0]
   executed, predicted, moved, plan_seconds, first_losses = [], [], [], 0.0, None
+  rest = None  # the previous round's plan, less its executed first step
   for t in range(n):
     keys = jax.random.split(rng.step_key(key, t), k)
     start_in = observe_batch(jnp.asarray(states), voxel_config)
     t0 = time.perf_counter()
     result = planner.plan_batch(model, params, start_in, goal_in, n - t, keys, plan_config,
-                                costs=costs)
+                                costs=costs,
+                                warm_plans=rest if plan_config.warm_start else None)
     jax.block_until_ready(result.plan)
+    rest = result.plan[:, 1:]
     plan_seconds += time.perf_counter() - t0
     first = np.asarray(result.plan[:, 0])
     if first_losses is None:

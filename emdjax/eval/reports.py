@@ -20,6 +20,7 @@ from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
 from emdjax.eval import figures, paper, planning, prediction, runs, tables
 from emdjax.model import emd
+from emdjax.plan import config as plan_config_lib
 from emdjax.plan import costs as costs_lib
 
 # ------------------------------------------------------------------- Table 3
@@ -119,13 +120,18 @@ def check_grasp_period(batch_step, exp, label: str) -> None:
 def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, baselines,
                     batch_step, seed: int, figure_dir: str | None = None,
                     num_figures: int = 0, log=print,
-                    grasp_on_cloth: float = 0.0) -> tuple[dict, dict]:
+                    grasp_on_cloth: float = 0.0, plan_budget: str | None = None,
+                    warm_start: bool = False) -> tuple[dict, dict]:
   """Closed-loop planning of every run with its planners, and the baselines.
 
   Args:
     planners_for: ``f(experiment) -> list of modes`` ("latent", "voxel").
     grasp_on_cloth: weight of ``costs.grasp_on_cloth`` added to the paper's planning
       loss (0: the paper's loss alone); its rows are named ``<row> +grasp``.
+    plan_budget: ``"IxT"``: every run searches with I instances x up to T iterations
+      instead of its config's (``plan.config.with_budget``); rows ``<row> @IxT``.
+    warm_start: replanning rounds start one instance from the rest of the previous
+      round's plan (``PlanConfig.warm_start``); rows ``<row> +warm``.
 
   Returns:
     ``({split: {row: {kind: summary}}}, {row: {kind: planning seconds per task}})``;
@@ -161,10 +167,10 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
             planning.execute_actions(tasks, np.asarray(tasks.actions), batch_step, voxel_config))
       for label, model, (exp, params, _) in zip(labels, models, loaded):
         for mode in planners_for(exp):
-          row = label + ("*" if mode == "voxel" else "") + (" +grasp" if grasp_on_cloth else "")
+          pc = run_plan_config(exp, mode, plan_budget, warm_start)
+          row = label + row_suffix(mode, grasp_on_cloth, plan_budget, pc.warm_start)
           out = planning.closed_loop_batch(
-              model, params, tasks, batch_step, exp.voxel,
-              dataclasses.replace(exp.plan, mode=mode),
+              model, params, tasks, batch_step, exp.voxel, pc,
               rng.step_key(rng.stream(seed, "plan"), 10 * n + i),
               costs=planning_costs(mode, exp.voxel, grasp_on_cloth))
           res.setdefault(row, {})[kind] = planning.summarize(out)
@@ -174,6 +180,23 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
       log(f"[{split} {kind}] {k} tasks in {time.perf_counter() - t0:.1f}s: " + ", ".join(
           f"{name} {r[kind]['mean']:.4f}" for name, r in res.items() if kind in r))
   return results, timing
+
+
+def row_suffix(mode: str, grasp_on_cloth: float = 0.0, plan_budget: str | None = None,
+               warm_start: bool = False) -> str:
+  """What a planning row adds to its run's label: ``*`` (voxel planner), `` +grasp``,
+  `` +warm`` (warm-started replanning), `` @IxT`` (a search budget other than the
+  run's)."""
+  budget = "" if plan_budget is None else " @%dx%d" % plan_config_lib.parse_budget(plan_budget)
+  return (("*" if mode == "voxel" else "") + (" +grasp" if grasp_on_cloth else "") +
+          (" +warm" if warm_start else "") + budget)
+
+
+def run_plan_config(exp, mode: str, plan_budget: str | None = None, warm_start: bool = False):
+  """The run's ``PlanConfig`` in planner ``mode``, with ``plan_budget`` (``"IxT"``) and
+  ``warm_start`` if given."""
+  pc = dataclasses.replace(exp.plan, mode=mode, warm_start=warm_start or exp.plan.warm_start)
+  return pc if plan_budget is None else plan_config_lib.with_budget(pc, plan_budget)
 
 
 def check_grasp_weight(grasp_on_cloth: float) -> None:
@@ -235,11 +258,12 @@ def planning_rows(results: dict) -> list[list]:
 
 
 def plan_times(workdirs, data: str, modes_for, lengths=(1, 2, 3), count: int = 20,
-               seed: int = 0) -> dict:
+               seed: int = 0, plan_budget: str | None = None) -> dict:
   """Mean and std of single-task plan time per length, over test-split tasks.
 
   Each length is compiled and warmed up once before ``count`` timed plans (device-
-  synchronised), as the paper's Table 5 reports steady-state times.
+  synchronised), as the paper's Table 5 reports steady-state times. ``plan_budget``
+  as in ``planning_report`` (rows ``<config> @IxT``).
   """
   from emdjax.plan import planner  # pylint: disable=g-import-not-at-top
   test = dataset.load(data, "test")
@@ -248,8 +272,8 @@ def plan_times(workdirs, data: str, modes_for, lengths=(1, 2, 3), count: int = 2
     exp, params, _ = runs.load_run(workdir)
     model = emd.make_model(exp.model)
     for mode in modes_for(exp):
-      row = exp.name + ("*" if mode == "voxel" else "")
-      pc = dataclasses.replace(exp.plan, mode=mode)
+      row = exp.name + row_suffix(mode, plan_budget=plan_budget)
+      pc = run_plan_config(exp, mode, plan_budget)
       for n in lengths:
         n_seq = test.vertices.shape[0]
         idx = np.arange(count) % n_seq

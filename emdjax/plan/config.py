@@ -47,11 +47,17 @@ class PlanConfig:
   # give the same plans; forward does ~3n times the FLOPs of reverse in half the
   # kernels, a trade for a launch-bound GPU (BUILD_NOTES.md, Appendix D).
   grad_mode: str = "reverse"
+  # Closed loop only (Algorithm 2; beyond the paper, which replans from random plans
+  # every round): each replanning round starts one search instance from the
+  # unexecuted rest of the previous round's plan (``plan_batch(warm_plans=)``); the
+  # other instances draw as usual, so the search can still leave it.
+  warm_start: bool = False
 
   def __post_init__(self):
     v.one_of(self, "mode", ("latent", "voxel"))
     v.one_of(self, "grad_mode", GRAD_MODES)
     v.one_of(self, "clip_actions", (True, False))
+    v.one_of(self, "warm_start", (True, False))
     for f in ("num_instances", "max_iterations", "patience", "check_every"):
       v.integer_at_least(self, f, 1)
     v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",
@@ -68,6 +74,36 @@ class PlanConfig:
     if not self.step_min <= self.step_init <= self.step_max:
       raise ValueError(f"PlanConfig.step_init ({self.step_init}) must lie in "
                        f"[step_min, step_max] = [{self.step_min}, {self.step_max}]")
+
+
+def parse_budget(spec: str) -> tuple[int, int]:
+  """``"IxT"`` -> ``(num_instances, max_iterations)``, e.g. ``"10x100"`` (the paper's).
+
+  Raises:
+    ValueError: naming the spec, when it is not two integers >= 1 joined by ``x``.
+  """
+  parts = str(spec).strip().lower().split("x")
+  try:
+    if len(parts) != 2:
+      raise ValueError
+    instances, iterations = int(parts[0]), int(parts[1])
+  except ValueError:
+    raise ValueError(f"a search budget is INSTANCESxITERATIONS, e.g. 10x100, got "
+                     f"{spec!r}") from None
+  if instances < 1 or iterations < 1:
+    raise ValueError(f"a search budget needs >= 1 instance and >= 1 iteration, got {spec!r}")
+  return instances, iterations
+
+
+def with_budget(config: "PlanConfig", spec: str) -> "PlanConfig":
+  """``config`` with the instances and iterations of budget ``spec`` (``parse_budget``)."""
+  instances, iterations = parse_budget(spec)
+  return dataclasses.replace(config, num_instances=instances, max_iterations=iterations)
+
+
+def budget_name(config: "PlanConfig") -> str:
+  """``"IxT"`` of ``config``: its instances x maximum iterations."""
+  return f"{config.num_instances}x{config.max_iterations}"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -298,10 +298,14 @@ _plan_jit = jax.jit(_plan_impl, static_argnames=("model", "n", "num", "static"))
 
 
 @functools.partial(jax.jit, static_argnames=("model", "n", "num", "static"))
-def _plan_batch_jit(model, params, starts, goals, keys, hyper, cost_args, n, num, static):
-  def one(start, goal, key):
-    return _plan_impl(model, params, start, goal, key, None, hyper, cost_args, n, num, static)
-  return jax.vmap(one)(starts, goals, keys)
+def _plan_batch_jit(model, params, starts, goals, keys, hyper, cost_args, n, num, static,
+                    warm=None):
+  def one(start, goal, key, warm_plan):
+    init = None
+    if warm_plan is not None:  # instance 0 starts from it, the others as drawn
+      init = _draw_plans(key, n, num, hyper).at[0].set(warm_plan)
+    return _plan_impl(model, params, start, goal, key, init, hyper, cost_args, n, num, static)
+  return jax.vmap(one)(starts, goals, keys, warm)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "max_n", "num", "static"))
@@ -565,7 +569,8 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
 def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
                goal_voxels: jax.typing.ArrayLike, n: int, keys: jax.Array,
                config: PlanConfig = PlanConfig(), *,
-               costs: Sequence[costs_lib.Cost] | None = None) -> PlanResult:
+               costs: Sequence[costs_lib.Cost] | None = None,
+               warm_plans: jax.typing.ArrayLike | None = None) -> PlanResult:
   """``plan`` for B tasks in one jitted call (``jit(vmap(plan))``).
 
   Args:
@@ -574,6 +579,10 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
     goal_voxels: [B, X, Y, Z].
     keys: [B] PRNG keys (or [B, 2] uint32 raw keys), one per task.
     costs: as in ``plan``; the same terms, weights and data for every task.
+    warm_plans: optional [B, n, 6]: task b's search instance 0 starts from
+      ``warm_plans[b]`` instead of its random draw (the other instances draw as
+      without it), e.g. the unexecuted rest of the previous round's plan in closed
+      loop (``PlanConfig.warm_start``). Beyond the paper.
 
   Returns:
     ``PlanResult`` with a leading batch axis B on every field. Every task keeps its
@@ -586,9 +595,19 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
   s = _check_task(model, params, start_voxels, goal_voxels, config, batched=True)
   keys = _check_key(keys, s.shape[0])
   terms, cost_args = _cost_parts(costs, config.mode)
+  if warm_plans is not None:
+    spec = _spec(warm_plans, "warm_plans")
+    if spec.shape != (s.shape[0], n, ACTION_SIZE):
+      raise ValueError(f"warm_plans must have shape [B={s.shape[0]}, n={n}, 6], got "
+                       f"{spec.shape}")
+    if not np.issubdtype(spec.dtype, np.floating):
+      raise ValueError(f"warm_plans must be floating, got {spec.dtype}")
+    if _is_concrete(warm_plans) and not bool(np.isfinite(np.asarray(warm_plans)).all()):
+      raise ValueError("warm_plans contains non-finite values (NaN or inf)")
+    warm_plans = jnp.asarray(warm_plans, jnp.float32)
   return _plan_batch_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
                          keys, _hyper(config), cost_args, n=n, num=config.num_instances,
-                         static=_static(config, terms))
+                         static=_static(config, terms), warm=warm_plans)
 
 
 def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
