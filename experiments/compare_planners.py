@@ -207,12 +207,9 @@ def main(argv):
            "Evaluations per plan: iRprop- counts instances x iterations actually run "
            "(each a forward and a backward pass, early stopping included); CEM and "
            "random shooting evaluate population x rounds plans forward only."]
-  paths = tables.write(_OUT.value, _STEM.value, "Planners compared: closed-loop binary "
-                       "error vs plan time", HEADER, rows, prov, notes=notes,
-                       overwrite=_OVERWRITE.value)
-  paths.append(tables.write_json(os.path.join(_OUT.value, f"{_STEM.value}.json"),
-                                 {"provenance": prov.__dict__, "results": results},
-                                 overwrite=_OVERWRITE.value))
+  paths = tables.write_with_json(_OUT.value, _STEM.value, "Planners compared: closed-loop "
+                                 "binary error vs plan time", HEADER, rows, prov, results,
+                                 notes=notes, overwrite=_OVERWRITE.value)
   print("wrote", *map(str, paths))
 
 

@@ -198,11 +198,9 @@ def main(argv):
            "the reference's.",
            "ms / plan: median latency of single plans (one task, compiled) on the device "
            "named above; GFLOP: per plan at the budget's maximum (planner.plan_flops)."]
-  paths = tables.write(_OUT.value, _STEM.value, "Plan quality vs search budget (iRprop-)",
-                       HEADER, rows, prov, notes=notes, overwrite=_OVERWRITE.value)
-  paths.append(tables.write_json(os.path.join(_OUT.value, f"{_STEM.value}.json"),
-                                 {"provenance": prov.__dict__, "results": results},
-                                 overwrite=_OVERWRITE.value))
+  paths = tables.write_with_json(_OUT.value, _STEM.value, "Plan quality vs search budget "
+                                 "(iRprop-)", HEADER, rows, prov, results, notes=notes,
+                                 overwrite=_OVERWRITE.value)
   print("wrote", *map(str, paths))
 
 

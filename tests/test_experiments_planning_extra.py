@@ -31,7 +31,11 @@ def tiny_run(tmp_path_factory):
   exp = dataclasses.replace(
       exp, model=dataclasses.replace(exp.model, features=features),
       voxel=dataclasses.replace(exp.voxel, subdivide=voxel.subdivision_for(0.35, exp.voxel)))
-  params = emd.init(jax.random.key(0), exp.model)
+  return _save_run(run, exp, emd.init(jax.random.key(0), exp.model))
+
+
+def _save_run(run: str, exp, params) -> str:
+  """``params`` saved as the best checkpoint of a run of ``exp`` in ``run``."""
   checkpoint.save(run, "best", 0, {"params": params}, {
       "experiment": exp.name, "config": dataclasses.asdict(exp), "seed": 0, "step": 0})
   return run
@@ -105,15 +109,11 @@ def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_
 def lively_run(tmp_path_factory, tiny_run):
   """tiny_run with E's and M's weights scaled up: at the paper's init a tiny net's
   discretized latents are all 0, and so is every plan's loss."""
-  from emdjax.train import checkpoint as ckpt  # pylint: disable=g-import-not-at-top
   from emdjax.eval import runs  # pylint: disable=g-import-not-at-top
   exp, params, _ = runs.load_run(tiny_run)
   params = {**params, "encoder": jax.tree.map(lambda x: 20 * x, params["encoder"]),
             "manipulator": jax.tree.map(lambda x: 20 * x, params["manipulator"])}
-  run = str(tmp_path_factory.mktemp("runs") / "C4_lively")
-  ckpt.save(run, "best", 0, {"params": params}, {
-      "experiment": exp.name, "config": dataclasses.asdict(exp), "seed": 0, "step": 0})
-  return run
+  return _save_run(str(tmp_path_factory.mktemp("runs") / "C4_lively"), exp, params)
 
 
 def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_run, tmp_path):  # noqa: F811

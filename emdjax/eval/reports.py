@@ -324,13 +324,9 @@ PLANNING_NOTES = ["Baselines: 'do nothing' scores the start state, 'random plan'
 
 def write_prediction(out, stem, results, splits, prov, overwrite):
   """Writes the Markdown, CSV and JSON files of Table 3."""
-  paths = tables.write(out, stem, "Table 3: outcome prediction, mean (std)",
-                       PREDICTION_HEADER, prediction_rows(results, splits),
-                       prov, notes=PREDICTION_NOTES, overwrite=overwrite)
-  paths.append(tables.write_json(os.path.join(out, f"{stem}.json"),
-                                 {"provenance": prov.__dict__, "results": results},
-                                 overwrite=overwrite))
-  return paths
+  return tables.write_with_json(out, stem, "Table 3: outcome prediction, mean (std)",
+                                PREDICTION_HEADER, prediction_rows(results, splits), prov,
+                                results, notes=PREDICTION_NOTES, overwrite=overwrite)
 
 
 def write_planning(out, stem, results, timing, times, prov, overwrite):

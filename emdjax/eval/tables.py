@@ -144,3 +144,15 @@ def write_json(path: str | os.PathLike, obj: Any, overwrite: bool = False) -> pa
   tmp.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))
   os.replace(tmp, path)
   return path
+
+
+def write_with_json(out_dir: str | os.PathLike, stem: str, title: str, header: Sequence[str],
+                    rows: Sequence[Sequence[Any]], prov: Provenance, results: Any,
+                    notes: Sequence[str] = (), overwrite: bool = False,
+                    extra: dict[str, Any] | None = None) -> list[pathlib.Path]:
+  """``write`` plus ``<stem>.json`` holding ``{"provenance", "results", **extra}``."""
+  paths = write(out_dir, stem, title, header, rows, prov, notes=notes, overwrite=overwrite)
+  paths.append(write_json(pathlib.Path(out_dir) / f"{stem}.json",
+                          {"provenance": prov.__dict__, "results": results, **(extra or {})},
+                          overwrite=overwrite))
+  return paths
