@@ -19,7 +19,7 @@ FLAG_SETS=${FLAG_SETS:-"default|--xla_gpu_triton_gemm_any=true"}
 TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2"}
 # The paper's search budget and two shorter ones (experiments/search_budget.py measures
 # what they cost in plan quality).
-PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse,forward --plan_budgets=10x100,10x50,10x40"}
+PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse,forward --plan_budgets=10x100,10x40,40x40"}
 out=${DEST:+$DEST/flag_sweep.jsonl}
 IFS='|' read -r -a sets <<< "$FLAG_SETS"
 for f in "${sets[@]}"; do

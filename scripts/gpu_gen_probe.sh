@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Issue 3's speed measurement in one device call: MJX warp generation of the default
+# dataset for at most GEN_LIMIT_S seconds (the generator's progress bar gives the
+# rate and the ETA of the whole dataset), after restoring a carried Warp kernel cache
+# (.warpcache/warp_cache.tgz.*). Writes to DEST (the device tool's $OUT):
+# generate.log (the bar's states one per line, last 3,000 lines), progress.json, and
+# this machine's Warp kernel cache as warp/warp_cache.tgz.* (15 MiB pieces).
+#   GEN_LIMIT_S=420 BATCH=512 DEST=$OUT scripts/gpu_gen_probe.sh
+# Needs mujoco, mujoco-mjx and warp importable (PYTHONPATH=$HOME/gpusite after the
+# carried site's install.sh calls).
+set -u
+cd "$(dirname "$0")/.."
+export PYTHONPATH="$HOME/gpusite:$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
+GEN_LIMIT_S=${GEN_LIMIT_S:-420}
+BATCH=${BATCH:-512}
+DEST=${DEST:-/tmp/emdjax_gen_probe}
+WORK=${WORK:-/tmp/emdjax_gen_probe_data}
+mkdir -p "$DEST"
+nvidia-smi -L 2>/dev/null | head -1
+if ls .warpcache/warp_cache.tgz.* >/dev/null 2>&1; then
+  mkdir -p ~/.cache && cat .warpcache/warp_cache.tgz.* | tar xzf - -C ~/.cache &&
+    echo "restored the Warp kernel cache ($(du -sh ~/.cache/warp | cut -f1))"
+fi
+start=$(date +%s)
+timeout -s TERM -k 10 "$GEN_LIMIT_S" python3 experiments/generate_data.py --out="$WORK" \
+  --backend=mjx --batch_size="$BATCH" ${GEN_FLAGS:-} > "$WORK.log" 2>&1
+rc=$?
+echo "generate rc=$rc after $(( $(date +%s) - start ))s (124: cut at GEN_LIMIT_S=$GEN_LIMIT_S)"
+tr '\r' '\n' < "$WORK.log" | grep -v '^[[:space:]]*$' > "$WORK.lines"
+tail -n 3000 "$WORK.lines" > "$DEST/generate.log"
+gzip -c "$WORK.lines" > "$DEST/generate_full.log.gz"
+echo "Warp modules loaded from the cache: $(grep -c '(cached)' "$WORK.lines"), built" \
+  "here: $(grep -c '(compiled)' "$WORK.lines")"
+grep 'generate:' "$DEST/generate.log" | tail -n 3
+grep -iv 'generate:\|module' "$DEST/generate.log" | tail -n 15
+cp "$WORK/progress.json" "$DEST/" 2>/dev/null && head -c 400 "$DEST/progress.json"; echo
+mkdir -p "$DEST/warp" && tar czf - -C ~/.cache warp 2>/dev/null |
+  split -b 15M - "$DEST/warp/warp_cache.tgz."
+ls -la "$DEST" "$DEST/warp"
