@@ -23,12 +23,14 @@ if ls .warpcache/warp_cache.tgz.* >/dev/null 2>&1; then
 fi
 start=$(date +%s)
 timeout -s TERM -k 10 "$GEN_LIMIT_S" python3 experiments/generate_data.py --out="$WORK" \
-  --backend=mjx --batch_size="$BATCH" ${GEN_FLAGS:-} > "$WORK.log" 2>&1
+  --backend=mjx --batch_size="$BATCH" ${GEN_FLAGS:-} > "$DEST/generate_raw.log" 2>&1
 rc=$?
 echo "generate rc=$rc after $(( $(date +%s) - start ))s (124: cut at GEN_LIMIT_S=$GEN_LIMIT_S)"
-tr '\r' '\n' < "$WORK.log" | grep -v '^[[:space:]]*$' > "$WORK.lines"
+# The raw log (progress-bar states joined by carriage returns) is written to DEST as it
+# runs, so a call cut off by its limit still brings it back; here it is split into lines.
+tr '\r' '\n' < "$DEST/generate_raw.log" | grep -v '^[[:space:]]*$' > "$WORK.lines"
 tail -n 3000 "$WORK.lines" > "$DEST/generate.log"
-gzip -c "$WORK.lines" > "$DEST/generate_full.log.gz"
+gzip -c "$WORK.lines" > "$DEST/generate_full.log.gz" && rm -f "$DEST/generate_raw.log"
 echo "Warp modules loaded from the cache: $(grep -c '(cached)' "$WORK.lines"), built" \
   "here: $(grep -c '(compiled)' "$WORK.lines")"
 grep 'generate:' "$DEST/generate.log" | tail -n 3
