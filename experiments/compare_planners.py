@@ -102,13 +102,6 @@ def _summary_cells(errors, seconds_per_task, round_seconds, evals, k):
           f"{1e3 * seconds_per_task:.2f}", f"{round_seconds:.4f}", evals, k]
 
 
-def _kinds() -> tuple[tuple[int, int], ...]:
-  try:
-    return tuple(tuple(int(x) for x in k.split("-")) for k in _KINDS.value)
-  except ValueError as e:
-    raise ValueError(f"--kinds must be n-i pairs like 1-0,2-1, got {_KINDS.value}") from e
-
-
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
@@ -116,6 +109,7 @@ def main(argv):
     tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{e}")
                             for e in ("md", "csv", "json")])
   reports.check_grasp_weight(_GRASP.value)
+  kinds = tasks_lib.parse_kinds(_KINDS.value)
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   loaded = [runs.load_run(w) for w in _RUNS.value]
   labels = [exp.name for exp, _, _ in loaded]
@@ -130,7 +124,7 @@ def main(argv):
     all_tasks = tasks_lib.planning_tasks(dataset.load(_DATA.value, split),
                                          per_kind=_PER_KIND.value,
                                          key=rng.step_key(rng.stream(_SEED.value, "eval"), 0))
-    all_tasks = {k: v for k, v in all_tasks.items() if k in _kinds()}
+    all_tasks = {k: v for k, v in all_tasks.items() if k in kinds}
     per_row: dict = {}
     for label, (exp, params, _) in zip(labels, loaded):
       model = emd.make_model(exp.model)

@@ -62,20 +62,6 @@ HEADER = ["split", "kind", "budget", "loss", "loss / ref", "gap share", "no wors
           "iterations", "GFLOP", "ms / plan", "tasks"]
 
 
-def parse_kinds(specs) -> tuple[tuple[int, int], ...]:
-  """``["1-0", "2-1"]`` -> ``((1, 0), (2, 1))``; a clear error for anything else."""
-  try:
-    kinds = tuple(tuple(int(x) for x in k.split("-")) for k in specs)
-  except ValueError:
-    kinds = ()
-  if not kinds or any(len(k) != 2 for k in kinds):
-    raise ValueError(f"--kinds must be n-i pairs like 1-0,2-1, got {list(specs)}")
-  unknown = [k for k in kinds if k not in tasks_lib.KINDS]
-  if unknown:
-    raise ValueError(f"--kinds: {unknown} are not Table 4 types {list(tasks_lib.KINDS)}")
-  return kinds
-
-
 def start_loss(model, params, starts, goals, mode: str) -> np.ndarray:
   """[B] the planning loss of the start state itself (no manipulation applied)."""
   def one(s, g):
@@ -108,9 +94,9 @@ def _ratio(loss: np.ndarray, base: np.ndarray) -> np.ndarray:
 def budget_rows(losses: dict, ref: str, start: np.ndarray) -> dict:
   """Per budget: the quality columns against the reference, from per-task losses."""
   base = losses[ref]
+  gain = float(np.mean(start) - np.mean(base))
   out = {}
   for name, loss in losses.items():
-    gain = float(np.mean(start) - np.mean(base))
     out[name] = {
         "loss": float(np.mean(loss)),
         "ratio": float(np.mean(_ratio(loss, base))),
@@ -126,7 +112,7 @@ def main(argv):
   if not _OVERWRITE.value:  # before any work
     tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{e}")
                             for e in ("md", "csv", "json")])
-  kinds = parse_kinds(_KINDS.value)
+  kinds = tasks_lib.parse_kinds(_KINDS.value)
   names = list(dict.fromkeys(s.strip().lower() for s in _BUDGETS.value))
   if not names:
     raise ValueError("--budgets is empty")

@@ -96,3 +96,12 @@ def test_rotation_helper_is_the_augment_one():
   v = np.random.default_rng(6).normal(size=(9, 3)).astype(np.float32)
   out = np.asarray(augment.transform_xy(v, np.pi / 2, False))
   np.testing.assert_allclose(out, np.stack([-v[:, 1], v[:, 0], v[:, 2]], -1), atol=1e-6)
+
+
+def test_parse_kinds_names_bad_specs():
+  assert tasks.parse_kinds(["1-0", "2-1", "3-0"]) == ((1, 0), (2, 1), (3, 0))
+  for bad in (["1"], ["a-b"], ["1-0-2"], []):
+    with pytest.raises(ValueError, match="must be n-i pairs"):
+      tasks.parse_kinds(bad)
+  with pytest.raises(ValueError, match=r"\[\(4, 0\)\] are not Table 4 types"):
+    tasks.parse_kinds(["1-0", "4-0"])

@@ -45,6 +45,24 @@ class Tasks(NamedTuple):
   seq_index: jax.Array
 
 
+def parse_kinds(specs) -> tuple[tuple[int, int], ...]:
+  """``["1-0", "2-1"]`` (a launcher's ``--kinds``) -> ``((1, 0), (2, 1))``.
+
+  Raises:
+    ValueError: naming the specs, for anything but ``n-i`` pairs of Table 4's types.
+  """
+  try:
+    kinds = tuple(tuple(int(x) for x in k.split("-")) for k in specs)
+  except ValueError:
+    kinds = ()
+  if not kinds or any(len(k) != 2 for k in kinds):
+    raise ValueError(f"--kinds must be n-i pairs like 1-0,2-1, got {list(specs)}")
+  unknown = [k for k in kinds if k not in KINDS]
+  if unknown:
+    raise ValueError(f"--kinds: {unknown} are not Table 4 types {list(KINDS)}")
+  return kinds
+
+
 def _check_kinds(kinds, length: int) -> tuple[tuple[int, int], ...]:
   out = []
   for kind in kinds:

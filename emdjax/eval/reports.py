@@ -331,15 +331,13 @@ def write_prediction(out, stem, results, splits, prov, overwrite):
 
 def write_planning(out, stem, results, timing, times, prov, overwrite):
   """Writes Table 4 (and its JSON) and, when timed, Table 5."""
-  paths = tables.write(out, stem, "Table 4/6: closed-loop planning, binary error of the "
-                       "executed plan vs the goal", PLANNING_HEADER,
-                       planning_rows(results), prov, notes=PLANNING_NOTES, overwrite=overwrite)
+  paths = tables.write_with_json(
+      out, stem, "Table 4/6: closed-loop planning, binary error of the executed plan vs "
+      "the goal", PLANNING_HEADER, planning_rows(results), prov, results,
+      notes=PLANNING_NOTES, overwrite=overwrite,
+      extra={"plan_seconds_per_task": timing, "plan_times": times})
   if times:
     paths += tables.write(out, f"{stem}_times", "Table 5: plan generation time per plan "
                           "length, mean (std)", TIMES_HEADER, times_rows(times),
                           prov, notes=["Paper: GTX 1080."], overwrite=overwrite)
-  paths.append(tables.write_json(os.path.join(out, f"{stem}.json"),
-                                 {"provenance": prov.__dict__, "results": results,
-                                  "plan_seconds_per_task": timing, "plan_times": times},
-                                 overwrite=overwrite))
   return paths

@@ -382,6 +382,16 @@ def _as_voxels(x) -> jax.Array:
   return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
 
 
+def _plan_values(x, spec: jax.ShapeDtypeStruct, name: str) -> jax.Array:
+  """Plans given by the caller (shape checked by the caller) as float32: refuses a
+  non-floating dtype and, when concrete, non-finite values."""
+  if not np.issubdtype(spec.dtype, np.floating):
+    raise ValueError(f"{name} must be floating, got {spec.dtype}")
+  if _is_concrete(x) and not bool(np.isfinite(np.asarray(x)).all()):
+    raise ValueError(f"{name} contains non-finite values (NaN or inf)")
+  return jnp.asarray(x, jnp.float32)
+
+
 def _check_n(n, name: str = "n") -> int:
   if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
     raise ValueError(f"{name} must be an integer >= 1 (it is static), got {n!r}")
@@ -555,11 +565,7 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
     spec = _spec(init_plans, "init_plans")
     if len(spec.shape) != 3 or spec.shape[1:] != (n, ACTION_SIZE) or spec.shape[0] < 1:
       raise ValueError(f"init_plans must have shape [I, n={n}, 6], got {spec.shape}")
-    if not np.issubdtype(spec.dtype, np.floating):
-      raise ValueError(f"init_plans must be floating, got {spec.dtype}")
-    if _is_concrete(init_plans) and not bool(np.isfinite(np.asarray(init_plans)).all()):
-      raise ValueError("init_plans contains non-finite values (NaN or inf)")
-    init_plans = jnp.asarray(init_plans, jnp.float32)
+    init_plans = _plan_values(init_plans, spec, "init_plans")
     num = spec.shape[0]
   return _plan_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels), key,
                    init_plans, _hyper(config), cost_args, n=n, num=num,
@@ -600,11 +606,7 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
     if spec.shape != (s.shape[0], n, ACTION_SIZE):
       raise ValueError(f"warm_plans must have shape [B={s.shape[0]}, n={n}, 6], got "
                        f"{spec.shape}")
-    if not np.issubdtype(spec.dtype, np.floating):
-      raise ValueError(f"warm_plans must be floating, got {spec.dtype}")
-    if _is_concrete(warm_plans) and not bool(np.isfinite(np.asarray(warm_plans)).all()):
-      raise ValueError("warm_plans contains non-finite values (NaN or inf)")
-    warm_plans = jnp.asarray(warm_plans, jnp.float32)
+    warm_plans = _plan_values(warm_plans, spec, "warm_plans")
   return _plan_batch_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
                          keys, _hyper(config), cost_args, n=n, num=config.num_instances,
                          static=_static(config, terms), warm=warm_plans)
