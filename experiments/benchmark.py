@@ -211,8 +211,9 @@ _PLAN_BATCH = flags.DEFINE_list("plan_batch", ["64", "256"], "plan: tasks per pl
 _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode "
                           "(default: the configuration's)")
 _PLAN_BUDGETS = flags.DEFINE_list("plan_budgets", [], "plan: search budgets "
-                                  "INSTANCESxITERATIONS to time (default: the config's, "
-                                  "the paper's 10x100)")
+                                  "INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL] to time "
+                                  "(default: the config's, the paper's 10x100, with "
+                                  "--plan_patience)")
 _PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
 _PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patience (default: "
                                  "the configuration's; = max iterations times a full search)")

@@ -42,8 +42,9 @@ _GRASP = flags.DEFINE_float(
     "loss. Its rows are named '<run> +grasp'.")
 
 _BUDGET = flags.DEFINE_string(
-    "plan_budget", None, "Search budget INSTANCESxITERATIONS replacing each run's (the "
-    "paper's 10x100), e.g. 10x40; its rows are named '<run> @IxT' "
+    "plan_budget", None, "Search budget INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL] "
+    "replacing each run's (the paper's 10x100), e.g. 10x40 or 10x100p10r0.01; its rows "
+    "are named '<run> @<budget>' "
     "(experiments/search_budget.py measures what a budget costs through the model).")
 
 _WARM = flags.DEFINE_bool(

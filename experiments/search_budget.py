@@ -46,8 +46,11 @@ from emdjax.plan import planner
 
 _DATA = flags.DEFINE_string("data", None, "Dataset directory.", required=True)
 _RUN = flags.DEFINE_string("run", None, "Training workdir (a trained EM*D net).", required=True)
-_BUDGETS = flags.DEFINE_list("budgets", ["10x100", "10x50", "10x40", "20x40", "10x30"],
-                             "Search budgets INSTANCESxITERATIONS; the first is the reference.")
+_BUDGETS = flags.DEFINE_list(
+    "budgets", ["10x100", "10x50", "10x40", "20x40", "10x30"],
+    "Search budgets INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL] (plan.config."
+    "parse_budget; e.g. 10x100p10r0.01 stops an instance after 10 iterations without "
+    "a 1 % improvement); the first is the reference.")
 _SPLITS = flags.DEFINE_list("splits", ["test"], "Splits to take tasks from.")
 _PER_KIND = flags.DEFINE_integer("per_kind", 100, "Tasks per subsequence type.")
 _KINDS = flags.DEFINE_list("kinds", ["1-0", "2-0", "3-0"], "Subsequence types n-i planned.")
@@ -60,16 +63,6 @@ _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing files.")
 
 HEADER = ["split", "kind", "budget", "loss", "loss / ref", "gap share", "no worse",
           "iterations", "GFLOP", "ms / plan", "tasks"]
-
-
-def start_loss(model, params, starts, goals, mode: str) -> np.ndarray:
-  """[B] the planning loss of the start state itself (no manipulation applied)."""
-  def one(s, g):
-    c = model.encode(params, s)
-    if mode == "latent":
-      return jnp.mean(jnp.square(c - model.encode(params, g)))
-    return jnp.mean(jnp.square(model.decode(params, c) - g))
-  return np.asarray(jax.jit(jax.vmap(one))(starts, goals), np.float64)
 
 
 def latency_ms(model, params, start, goal, n: int, key, config, count: int) -> float:
@@ -113,7 +106,8 @@ def main(argv):
     tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{e}")
                             for e in ("md", "csv", "json")])
   kinds = tasks_lib.parse_kinds(_KINDS.value)
-  names = list(dict.fromkeys(s.strip().lower() for s in _BUDGETS.value))
+  names = list(dict.fromkeys(plan_config_lib.format_budget(plan_config_lib.parse_budget(s))
+                             for s in _BUDGETS.value))  # a bad spec fails here
   if not names:
     raise ValueError("--budgets is empty")
   exp, params, _ = runs.load_run(_RUN.value)
@@ -136,7 +130,8 @@ def main(argv):
       goals = planning.observe_batch(jnp.asarray(tasks.goal_vertices), exp.voxel)
       key = rng.step_key(rng.stream(_SEED.value, "plan"), 10 * n + i)
       keys = jax.random.split(key, starts.shape[0])
-      start = start_loss(model, params, starts, goals, exp.plan.mode)
+      start = np.asarray(planner.start_losses(model, params, starts, goals, exp.plan),
+                         np.float64)
       losses, its, extra = {}, {}, {}
       for b, pc in budgets.items():
         r = planner.plan_batch(model, params, starts, goals, n, keys, pc)
@@ -176,8 +171,10 @@ def main(argv):
       "dataset": os.path.abspath(_DATA.value), "run": os.path.abspath(_RUN.value),
       "mode": exp.plan.mode, "reference": ref})
   notes = [f"Reference budget: {ref} (instances x maximum iterations; the paper's is "
-           f"10x100). Every budget plans the same tasks from the same keys with the run's "
-           f"PlanConfig otherwise (patience {exp.plan.patience}, {exp.plan.mode} loss).",
+           f"10x100; pP / rR: patience P and stall tolerance R, PlanConfig.patience / "
+           f"stall_rtol). Every budget plans the same tasks from the same keys with the "
+           f"run's PlanConfig otherwise (patience {exp.plan.patience}, stall_rtol "
+           f"{exp.plan.stall_rtol:g}, {exp.plan.mode} loss).",
            "loss / ref: mean over tasks of the per-task ratio; gap share: (loss - ref) / "
            "(start - ref) of the means, the share of the reference's improvement over the "
            "start state that the budget gives up; no worse: share of tasks with loss <= "

@@ -122,7 +122,8 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   assert set(plan) == {"C4 +grasp +warm @3x4"}
   assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4 +grasp +warm @3x4"].values())
   for flag, msg in (("--grasp_on_cloth=-1", "grasp_on_cloth must be a finite weight"),
-                    ("--plan_budget=3by4", "INSTANCESxITERATIONS, e.g. 10x100, got '3by4'")):
+                    ("--plan_budget=3by4", "INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL], e.g. 10x100 (the paper's) or "
+                     "10x100p10r0.01, got '3by4'")):
     proc = _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}", flag,
                 "--stem=table4bad", f"--out={out}", check=False)
     assert proc.returncode != 0 and msg in proc.stderr
@@ -225,7 +226,8 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
       ("plan_batch", "forward")]
   single = [r for r in rows if r["task"] == "plan"]
   assert all(r["latency_ms"] > 0 and 1 <= r["iterations"] <= 100 for r in single)
-  assert {r["budget"] for r in rows} == {"10x100"}  # the config's (the paper's) budget
+  # The config's (the paper's) budget, with the patience of --plan_patience.
+  assert {r["budget"] for r in rows} == {"10x100p1"}
   # Forward mode counts (1 + 6 n) / 2 times the FLOPs of reverse mode per iteration.
   assert single[1]["gflop_per_plan_max"] > 3 * single[0]["gflop_per_plan_max"]
 

@@ -119,14 +119,15 @@ def lively_run(tmp_path_factory, tiny_run):
 def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_run, tmp_path):  # noqa: F811
   out = tmp_path / "budget"
   args = [f"--data={tiny_data}", f"--run={lively_run}", "--splits=test", "--per_kind=1",
-          "--kinds=1-0,2-0", "--budgets=10x6,10x2,3x6", "--time_plans=1", f"--out={out}"]
+          "--kinds=1-0,2-0", "--budgets=10x6,10x2,3x6,10X6p1r0.5", "--time_plans=1", f"--out={out}"]
   _run("search_budget.py", *args)
   md = (out / "search_budget.md").read_text()
   assert "Command: `python" in md and "search_budget.py" in md and "Device: cpu" in md
   rows = _csv_rows(out / "search_budget.csv")
   assert rows[0][:4] == ["split", "kind", "budget", "loss"]
   by = {(r[1], r[2]): r for r in rows[1:]}
-  assert set(by) == {(k, b) for k in ("1-0", "2-0", "all") for b in ("10x6", "10x2", "3x6")}
+  assert set(by) == {(k, b) for k in ("1-0", "2-0", "all")
+                     for b in ("10x6", "10x2", "3x6", "10x6p1r0.5")}  # specs canonical
   for k in ("1-0", "2-0", "all"):  # the reference against itself
     assert by[(k, "10x6")][4:7] == ["1.0000", "0.000", "1.00"]
   for k in ("1-0", "2-0"):
@@ -138,15 +139,20 @@ def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_
   # 10x2 is the first 2 iterations of 10x6's searches (same keys, same instances): its
   # best loss can only be the same or worse, task by task.
   res = json.load(open(out / "search_budget.json"))["results"]["test"]
+  # So is a search stopped early by its stall rule (patience 1, 50 % tolerance).
   for k in ("1-0", "2-0"):
-    ref, short = np.asarray(res[k]["10x6"]["losses"]), np.asarray(res[k]["10x2"]["losses"])
-    assert np.all(short >= ref) and np.all(np.isfinite(ref)) and np.all(ref > 0)
-    assert res[k]["10x2"]["ratio"] >= 1.0
+    ref = np.asarray(res[k]["10x6"]["losses"])
+    assert np.all(np.isfinite(ref)) and np.all(ref > 0)
+    for short in ("10x2", "10x6p1r0.5"):
+      assert np.all(np.asarray(res[k][short]["losses"]) >= ref)
+      assert res[k][short]["ratio"] >= 1.0
+    assert 2 <= res[k]["10x6p1r0.5"]["iterations"] <= 6
   with pytest.raises(AssertionError, match="refusing to overwrite"):
     _run("search_budget.py", *args)
   bad = _run("search_budget.py", *args[:-2], "--budgets=10x6,ten", f"--out={tmp_path / 'b'}",
              check=False)
-  assert bad.returncode != 0 and "INSTANCESxITERATIONS, e.g. 10x100, got 'ten'" in bad.stderr
+  assert bad.returncode != 0 and ("INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL], e.g. 10x100 "
+                                  "(the paper's) or 10x100p10r0.01, got 'ten'" in bad.stderr)
   bad = _run("search_budget.py", *args[:4], "--kinds=4-0", f"--out={tmp_path / 'b'}",
              check=False)
   assert bad.returncode != 0 and "are not Table 4 types" in bad.stderr

@@ -162,6 +162,44 @@ def test_early_stopping_triggers():
   assert int(r.iterations) == cfg.max_iterations
 
 
+def _stop_iteration(losses, patience, rtol, max_iterations):
+  """The iteration count the stop rule gives for recorded losses [num, T], in numpy."""
+  num = losses.shape[0]
+  stagnant, reset = np.zeros(num, int), np.full(num, np.inf)
+  for t in range(max_iterations):
+    progress = losses[:, t] < reset * (1 - rtol)
+    stagnant = np.where(progress, 0, stagnant + 1)
+    reset = np.where(progress, losses[:, t], reset)
+    if (stagnant >= patience).all():
+      return t + 1
+  return max_iterations
+
+
+def test_stall_rtol_stops_slow_progress_and_keeps_the_best():
+  start, goal = _task(3, _true_actions(3, 2))
+  # Off the reachable set (16 equations, 12 unknowns): the loss levels off above 0, so
+  # its relative progress fades, while each iteration still lowers it a little.
+  goal = goal.copy()
+  goal.reshape(-1)[:L] += 0.05 * np.random.default_rng(3).normal(size=L).astype(np.float32)
+  base = PlanConfig(max_iterations=100, patience=6, num_instances=4)
+  paper = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(3), base)
+  assert int(paper.iterations) == 100  # MODEL keeps improving: the paper's rule never stops
+  for rtol in (0.02, 0.1):
+    r = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(3),
+                     dataclasses.replace(base, stall_rtol=rtol))
+    losses = np.asarray(r.losses, np.float64)
+    it = int(r.iterations)
+    assert it < 100, rtol
+    # Same iterations as the paper's search up to the stop (the rule moves only the stop).
+    np.testing.assert_array_equal(losses[:, :it], np.asarray(paper.losses)[:, :it])
+    assert np.isnan(losses[:, it:]).all()
+    assert it == _stop_iteration(np.nan_to_num(losses, nan=np.inf), 6, rtol, 100)
+    # The best plan is kept at every lower loss, not only at a reset.
+    np.testing.assert_allclose(r.instance_losses, np.nanmin(losses, axis=1), rtol=1e-6)
+  # rtol 0 is the paper's rule, through the same code path.
+  assert _stop_iteration(np.asarray(paper.losses, np.float64), 6, 0.0, 100) == 100
+
+
 @pytest.mark.parametrize("model", [MODEL, FROZEN])
 def test_check_every_does_not_change_results(model):
   start, goal = _task(1, _true_actions(1, 2))
@@ -433,16 +471,46 @@ class TestBadInput:
 
 def test_search_budgets_parse_and_apply():
   from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top
-  assert plan_config.parse_budget("10x100") == (10, 100)
-  assert plan_config.parse_budget(" 20X40 ") == (20, 40)
-  pc = plan_config.with_budget(PlanConfig(eta_plus=1.2), "3x7")
-  assert (pc.num_instances, pc.max_iterations, pc.eta_plus) == (3, 7, 1.2)
+  assert plan_config.parse_budget("10x100") == (10, 100, None, None)
+  assert plan_config.parse_budget(" 20X40 ") == (20, 40, None, None)
+  assert plan_config.parse_budget("10x100p10r0.01") == (10, 100, 10, 0.01)
+  assert plan_config.parse_budget("4x50r1e-3") == (4, 50, None, 1e-3)
+  pc = plan_config.with_budget(PlanConfig(eta_plus=1.2, patience=9), "3x7")
+  assert (pc.num_instances, pc.max_iterations, pc.eta_plus, pc.patience, pc.stall_rtol) == (
+      3, 7, 1.2, 9, 0.0)  # what the spec leaves out stays the config's
+  pc = plan_config.with_budget(PlanConfig(), "3x7p4r0.05")
+  assert (pc.patience, pc.stall_rtol) == (4, 0.05)
   assert plan_config.budget_name(PlanConfig()) == "10x100"  # the paper's
-  for bad in ("10", "10x", "x5", "10x5x2", "ax5", "1.5x4"):
+  assert plan_config.budget_name(pc) == "3x7p4r0.05"
+  assert plan_config.with_budget(PlanConfig(), plan_config.budget_name(pc)) == pc
+  for bad in ("10", "10x", "x5", "10x5x2", "ax5", "1.5x4", "10x5q3", "10x5r", "10x5r0.1p3",
+              "10x5r1.2.3"):
     with pytest.raises(ValueError, match="INSTANCESxITERATIONS"):
       plan_config.parse_budget(bad)
-  with pytest.raises(ValueError, match=">= 1 instance"):
-    plan_config.parse_budget("0x5")
+  for bad in ("0x5", "10x5p0"):
+    with pytest.raises(ValueError, match=">= 1 instance"):
+      plan_config.parse_budget(bad)
+  with pytest.raises(ValueError, match="stall tolerance"):
+    plan_config.parse_budget("10x5r1.5")
+  with pytest.raises(ValueError, match="stall_rtol must be < 1"):
+    PlanConfig(stall_rtol=1.0)
+
+
+def test_start_losses_score_the_start_state_as_the_search_does():
+  tasks = [_task(s, _true_actions(s, 1)) for s in range(3)]
+  starts = np.stack([t[0] for t in tasks])
+  goals = np.stack([t[1] for t in tasks])
+  enc = jax.vmap(lambda v: MODEL.encode(PARAMS, v))
+  want = np.mean(np.square(np.asarray(enc(starts)) - np.asarray(enc(goals))), axis=1)
+  got = planner.start_losses(MODEL, PARAMS, starts, goals, PlanConfig())
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+  assert np.all(want > 0)
+  dec = jax.vmap(lambda v: MODEL.decode(PARAMS, MODEL.encode(PARAMS, v)))
+  want = np.mean(np.square(np.asarray(dec(starts)) - goals), axis=(1, 2, 3))
+  got = planner.start_losses(MODEL, PARAMS, starts, goals, PlanConfig(mode="voxel"))
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+  with pytest.raises(ValueError, match="starts must be voxels"):
+    planner.start_losses(MODEL, PARAMS, starts[0], goals[0])
 
 
 def test_plan_batch_warm_plans_start_instance_zero():

@@ -128,8 +128,9 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
     planners_for: ``f(experiment) -> list of modes`` ("latent", "voxel").
     grasp_on_cloth: weight of ``costs.grasp_on_cloth`` added to the paper's planning
       loss (0: the paper's loss alone); its rows are named ``<row> +grasp``.
-    plan_budget: ``"IxT"``: every run searches with I instances x up to T iterations
-      instead of its config's (``plan.config.with_budget``); rows ``<row> @IxT``.
+    plan_budget: ``"IxT[pP][rR]"``: every run searches with I instances x up to T
+      iterations (and patience P, stall tolerance R where given) instead of its
+      config's (``plan.config.with_budget``); rows ``<row> @IxT[pP][rR]``.
     warm_start: replanning rounds start one instance from the rest of the previous
       round's plan (``PlanConfig.warm_start``); rows ``<row> +warm``.
 
@@ -185,9 +186,10 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
 def row_suffix(mode: str, grasp_on_cloth: float = 0.0, plan_budget: str | None = None,
                warm_start: bool = False) -> str:
   """What a planning row adds to its run's label: ``*`` (voxel planner), `` +grasp``,
-  `` +warm`` (warm-started replanning), `` @IxT`` (a search budget other than the
-  run's)."""
-  budget = "" if plan_budget is None else " @%dx%d" % plan_config_lib.parse_budget(plan_budget)
+  `` +warm`` (warm-started replanning), `` @IxT[pP][rR]`` (a search budget other than
+  the run's, ``plan.config.parse_budget``)."""
+  budget = ("" if plan_budget is None else
+            " @" + plan_config_lib.format_budget(plan_config_lib.parse_budget(plan_budget)))
   return (("*" if mode == "voxel" else "") + (" +grasp" if grasp_on_cloth else "") +
           (" +warm" if warm_start else "") + budget)
 

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import re
+from typing import NamedTuple
 
 from emdjax import _validate as v
 
@@ -18,6 +20,12 @@ class PlanConfig:
   num_instances: int = 10
   max_iterations: int = 100
   patience: int = 25  # stop once every instance has been stagnant this long
+  # Beyond the paper (0: its rule, where any lower loss resets the stagnation count):
+  # an iteration resets an instance's count only when it lowers the loss by more than
+  # this fraction below the loss of the instance's last reset (as Keras'
+  # EarlyStopping(min_delta) does, relatively). The best plan is still kept at every
+  # lower loss; this only moves the stop, the lever on single-plan latency.
+  stall_rtol: float = 0.0
   eta_plus: float = 1.5
   eta_minus: float = 0.33
   step_init: float = 0.1
@@ -63,6 +71,9 @@ class PlanConfig:
     v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",
                "grasp_range", "max_displacement", "grasp_bound")
     v.non_negative(self, "length_penalty")
+    v.non_negative(self, "stall_rtol")
+    if self.stall_rtol >= 1:
+      raise ValueError(f"PlanConfig.stall_rtol must be < 1, got {self.stall_rtol}")
     v.not_above(self, "grasp_range", "grasp_bound",
                 "initial plans would start outside the clipped domain")
     v.in_range(self, "one_hand_prob", 0.0, 1.0)
@@ -76,34 +87,74 @@ class PlanConfig:
                        f"[step_min, step_max] = [{self.step_min}, {self.step_max}]")
 
 
-def parse_budget(spec: str) -> tuple[int, int]:
-  """``"IxT"`` -> ``(num_instances, max_iterations)``, e.g. ``"10x100"`` (the paper's).
+class Budget(NamedTuple):
+  """A parsed search budget (``parse_budget``); ``None``: keep the config's value."""
+
+  instances: int
+  iterations: int
+  patience: int | None = None
+  stall_rtol: float | None = None
+
+
+_BUDGET_RE = re.compile(r"^(\d+)x(\d+)(?:p(\d+))?(?:r([0-9.]+(?:e-?\d+)?))?$")
+_BUDGET_HELP = ("a search budget is INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL], e.g. "
+                "10x100 (the paper's) or 10x100p10r0.01")
+
+
+def parse_budget(spec: str) -> Budget:
+  """``"IxT[pP][rR]"`` -> ``Budget``: ``I`` search instances x at most ``T`` iterations,
+  optionally stopping after ``P`` stagnant iterations (``PlanConfig.patience``) with
+  relative tolerance ``R`` (``PlanConfig.stall_rtol``). ``"10x100"`` is the paper's.
 
   Raises:
-    ValueError: naming the spec, when it is not two integers >= 1 joined by ``x``.
+    ValueError: naming the spec, when it does not parse or a number is out of range.
   """
-  parts = str(spec).strip().lower().split("x")
+  m = _BUDGET_RE.match(str(spec).strip().lower())
+  if m is None:
+    raise ValueError(f"{_BUDGET_HELP}, got {spec!r}")
   try:
-    if len(parts) != 2:
-      raise ValueError
-    instances, iterations = int(parts[0]), int(parts[1])
+    rtol = None if m.group(4) is None else float(m.group(4))
   except ValueError:
-    raise ValueError(f"a search budget is INSTANCESxITERATIONS, e.g. 10x100, got "
-                     f"{spec!r}") from None
-  if instances < 1 or iterations < 1:
-    raise ValueError(f"a search budget needs >= 1 instance and >= 1 iteration, got {spec!r}")
-  return instances, iterations
+    raise ValueError(f"{_BUDGET_HELP}, got {spec!r}") from None
+  b = Budget(int(m.group(1)), int(m.group(2)),
+             None if m.group(3) is None else int(m.group(3)), rtol)
+  if b.instances < 1 or b.iterations < 1 or (b.patience is not None and b.patience < 1):
+    raise ValueError(f"a search budget needs >= 1 instance, iteration and patience, got "
+                     f"{spec!r}")
+  if rtol is not None and not 0.0 <= rtol < 1.0:
+    raise ValueError(f"a search budget's stall tolerance must lie in [0, 1), got {spec!r}")
+  return b
 
 
 def with_budget(config: "PlanConfig", spec: str) -> "PlanConfig":
-  """``config`` with the instances and iterations of budget ``spec`` (``parse_budget``)."""
-  instances, iterations = parse_budget(spec)
-  return dataclasses.replace(config, num_instances=instances, max_iterations=iterations)
+  """``config`` with the instances, iterations and (where given) patience and stall
+  tolerance of budget ``spec`` (``parse_budget``)."""
+  b = parse_budget(spec)
+  changes = dict(num_instances=b.instances, max_iterations=b.iterations)
+  if b.patience is not None:
+    changes["patience"] = b.patience
+  if b.stall_rtol is not None:
+    changes["stall_rtol"] = b.stall_rtol
+  return dataclasses.replace(config, **changes)
+
+
+def format_budget(budget: Budget) -> str:
+  """The canonical spec of a parsed ``budget`` (``parse_budget`` inverts it)."""
+  name = f"{budget.instances}x{budget.iterations}"
+  if budget.patience is not None:
+    name += f"p{budget.patience}"
+  if budget.stall_rtol is not None:
+    name += f"r{budget.stall_rtol:g}"
+  return name
 
 
 def budget_name(config: "PlanConfig") -> str:
-  """``"IxT"`` of ``config``: its instances x maximum iterations."""
-  return f"{config.num_instances}x{config.max_iterations}"
+  """The budget spec of ``config``: ``"IxT"``, plus ``pP`` / ``rR`` where its patience
+  or stall tolerance differ from the paper's (25, 0); ``with_budget`` inverts it."""
+  return format_budget(Budget(
+      config.num_instances, config.max_iterations,
+      None if config.patience == PlanConfig.patience else config.patience,
+      config.stall_rtol or None))
 
 
 @dataclasses.dataclass(frozen=True)

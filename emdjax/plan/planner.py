@@ -10,7 +10,8 @@ state it is applied to (a one-handed manipulation has ``g2 == g1``). For start v
 with ``num_instances`` independent searches started from random plans, run side by
 side (``vmap``) for at most ``max_iterations`` iterations of iRprop- in one
 ``lax.while_loop``, stopped once every instance has gone ``patience`` iterations
-without improving its best loss. Each instance keeps the best plan it has evaluated;
+without improving its best loss (with ``stall_rtol`` > 0, beyond the paper: without
+lowering it by more than that fraction below the loss of its last reset). Each instance keeps the best plan it has evaluated;
 the result is the best of those.
 
 Design decisions (see also notes/plan_notes.md):
@@ -156,7 +157,8 @@ def _hyper(config: PlanConfig) -> dict[str, float]:
   # Python floats are traced (weakly typed) jit arguments: changing them never recompiles.
   return {f: float(getattr(config, f)) for f in (
       "eta_plus", "eta_minus", "step_init", "step_min", "step_max", "grasp_range",
-      "max_displacement", "one_hand_prob", "length_penalty", "grasp_bound")}
+      "max_displacement", "one_hand_prob", "length_penalty", "grasp_bound",
+      "stall_rtol")}
 
 
 def _action_bounds(hyper: dict, clip: bool) -> jax.Array:
@@ -239,6 +241,7 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
     best_loss: jax.Array
     best_plans: jax.Array
     stagnant: jax.Array
+    reset_loss: jax.Array  # the loss at the instance's last reset of ``stagnant``
     losses: jax.Array
 
   def active(c: Carry):
@@ -248,6 +251,9 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
     loss, grad = value_and_grad(c.plans, lengths)
     loss = loss.astype(jnp.float32)
     improved = loss < c.best_loss  # False for NaN: a diverged instance just stagnates
+    # With stall_rtol = 0 (the paper's rule) progress == improved and reset_loss ==
+    # best_loss; inf * (1 - rtol) = inf, so the first finite loss always resets.
+    progress = loss < c.reset_loss * (1.0 - hyper["stall_rtol"])
     updates, opt_state = tx.update(grad, c.opt_state)
     return Carry(
         it=c.it + 1,
@@ -255,7 +261,8 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
         opt_state=opt_state,
         best_loss=jnp.where(improved, loss, c.best_loss),
         best_plans=jnp.where(improved[:, None, None], c.plans, c.best_plans),
-        stagnant=jnp.where(improved, 0, c.stagnant + 1),
+        stagnant=jnp.where(progress, 0, c.stagnant + 1),
+        reset_loss=jnp.where(progress, loss, c.reset_loss),
         losses=jax.lax.dynamic_update_index_in_dim(c.losses, loss, c.it, axis=1))
 
   def body(c: Carry):
@@ -276,6 +283,7 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
       best_loss=jnp.full((num,), jnp.inf, jnp.float32),
       best_plans=init_plans,
       stagnant=jnp.zeros((num,), jnp.int32),
+      reset_loss=jnp.full((num,), jnp.inf, jnp.float32),
       losses=jnp.full((num, static.max_iterations), jnp.nan, jnp.float32))
   out = jax.lax.while_loop(active, body, init)
   return out.best_plans, out.best_loss, out.losses, out.it
@@ -610,6 +618,34 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
   return _plan_batch_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
                          keys, _hyper(config), cost_args, n=n, num=config.num_instances,
                          static=_static(config, terms), warm=warm_plans)
+
+
+def start_losses(model, params, start_voxels: jax.typing.ArrayLike,
+                 goal_voxels: jax.typing.ArrayLike,
+                 config: PlanConfig = PlanConfig()) -> jax.Array:
+  """[B] the paper's planning loss (``config.mode``) of the empty plan: each start
+  state scored against its goal as the search scores a plan (``E M^0 [D]``), the
+  level a search has to improve on.
+
+  Args:
+    model, params, config: as in ``plan``.
+    start_voxels, goal_voxels: [B, X, Y, Z].
+
+  Raises:
+    ValueError: as ``plan_batch``.
+  """
+  _check_task(model, params, start_voxels, goal_voxels, config, batched=True)
+  terms, cost_args = _cost_parts(None, config.mode)
+  return _start_losses_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
+                           cost_args, terms=terms)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "terms"))
+def _start_losses_jit(model, params, starts, goals, cost_args, terms):
+  def one(start, goal):
+    return _objective(model, params, _task(model, params, start, goal), cost_args, terms,
+                      jnp.zeros((0, ACTION_SIZE), jnp.float32))
+  return jax.vmap(one)(starts, goals)
 
 
 def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
