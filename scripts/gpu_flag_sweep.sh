@@ -3,26 +3,30 @@
 # graphs / command buffers: both workloads are bound by kernel launches on an H100,
 # BUILD_NOTES.md "Session 4"). One process per flag set; JSON rows go to stdout and,
 # with DEST set, to $DEST/flag_sweep.jsonl, each tagged with its XLA_FLAGS.
-#   DEST=$OUT PER_RUN_S=60 scripts/gpu_flag_sweep.sh   (about 2 x (60 + 120) s)
+#   DEST=$OUT PER_RUN_S=45 scripts/gpu_flag_sweep.sh   (at most 45 + 180 s per flag set)
 # Needs no MuJoCo (the benchmark's train and plan tasks use synthetic voxels).
 set -u
 cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 PER_RUN_S=${PER_RUN_S:-60}
 DEST=${DEST:-}
-# Defaults: XLA's own flags, and Triton GEMM fusion for every GEMM (it can fuse M's
-# bias + tanh + residual and their backward into the GEMM kernels: fewer launches). The
-# command-buffer variants left planning as fast and made training slower on an H100
-# (BUILD_NOTES.md, session 5):
+# Default: XLA's own flags only. Measured alternatives (BUILD_NOTES.md): the
+# command-buffer variants left planning as fast and made training slower (H100,
+# session 5); Triton GEMM fusion for every GEMM changed training and the 10-instance
+# search by < 0.5 % and saved 5 % at 40 instances (H100, session 13):
 #   FLAG_SETS="default|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
-FLAG_SETS=${FLAG_SETS:-"default|--xla_gpu_triton_gemm_any=true"}
+#   FLAG_SETS="default|--xla_gpu_triton_gemm_any=true"
+FLAG_SETS=${FLAG_SETS:-"default"}
 TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2"}
-# The paper's search budget and two shorter ones (experiments/search_budget.py measures
-# what they cost in plan quality).
-# Reverse mode only (forward mode gained 1.05-1.14x at n = 3, sessions 5-6). Each
-# (budget, mode) compiles a plan and a plan_batch: PLAN_RUN_S (default 2 PER_RUN_S).
-PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --plan_budgets=10x100,10x40,40x40"}
-PLAN_RUN_S=${PLAN_RUN_S:-$((2 * PER_RUN_S))}
+# The paper's search budget and the shorter ones that fit issue 6's 20 ms for a 3-step
+# plan by session 13's H100 fit (3.7 ms + 0.42 ms per iteration at 10 instances, ~0.50
+# at 40): 10x40 measured 20.4 ms there; 40x30 and 20x35 are projected. float32 and
+# bfloat16 (1.2x faster plans on an H200, session 6). experiments/search_budget.py
+# measures what a budget costs in plan quality. Reverse mode only (forward mode gained
+# 1.05-1.14x at n = 3, sessions 5-6). Each (budget, dtype) compiles a plan and a
+# plan_batch: PLAN_RUN_S (default 4 PER_RUN_S).
+PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --compute_dtype=float32,bfloat16 --plan_budgets=10x100,10x40,40x30,20x35"}
+PLAN_RUN_S=${PLAN_RUN_S:-$((4 * PER_RUN_S))}
 out=${DEST:+$DEST/flag_sweep.jsonl}
 IFS='|' read -r -a sets <<< "$FLAG_SETS"
 for f in "${sets[@]}"; do

@@ -6,6 +6,9 @@
 # generate.log (the bar's states one per line, last 3,000 lines), progress.json, and
 # this machine's Warp kernel cache as warp/warp_cache.tgz.* (15 MiB pieces).
 #   GEN_LIMIT_S=420 BATCH=512 DEST=$OUT scripts/gpu_gen_probe.sh
+# GEN_FLAGS adds generate_data.py flags, e.g. the cheaper solver budget that session 13
+# proposes for the 10-minute goal: GEN_FLAGS="--solver_iterations=10 --ls_iterations=5"
+# (the carried cache then misses the line-search kernel, specialised on its count).
 # Needs mujoco, mujoco-mjx and warp importable (PYTHONPATH=$HOME/gpusite after the
 # carried site's install.sh calls).
 set -u
