@@ -217,6 +217,9 @@ _PLAN_BUDGETS = flags.DEFINE_list("plan_budgets", [], "plan: search budgets "
 _PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
 _PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patience (default: "
                                  "the configuration's; = max iterations times a full search)")
+_CHECK_EVERY = flags.DEFINE_list("plan_check_every", [], "plan: PlanConfig.check_every "
+                                  "values to time (iterations per while-loop trip, i.e. "
+                                  "per device->host stop test; default: the config's)")
 _GRAD_MODE = flags.DEFINE_list("grad_mode", ["reverse", "forward"], "plan: action-gradient "
                                 "modes to time (PlanConfig.grad_mode)")
 _SEEDS = flags.DEFINE_list("seeds", ["1"], "train: seeds trained side by side on the "
@@ -441,9 +444,11 @@ def plan_task() -> list[dict]:
   rows = []
   base = pc
   budgets = _PLAN_BUDGETS.value or [plan_config.budget_name(base)]
-  for n, budget, grad_mode, cd in itertools.product(map(int, _PLAN_LENGTHS.value), budgets,
-                                                    _GRAD_MODE.value, _COMPUTE_DTYPE.value):
-    pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode)
+  checks = [int(c) for c in _CHECK_EVERY.value] or [base.check_every]
+  for n, budget, check, grad_mode, cd in itertools.product(
+      map(int, _PLAN_LENGTHS.value), budgets, checks, _GRAD_MODE.value, _COMPUTE_DTYPE.value):
+    pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode,
+                             check_every=check)
     model = emd.make_model(dataclasses.replace(e.model, compute_dtype=cd))
     flops = planner.plan_flops(e.model, n, pc)
     start, goal = jax.device_put(vox()), jax.device_put(vox())
@@ -453,7 +458,8 @@ def plan_task() -> list[dict]:
     iters = int(planner.plan(model, params, start, goal, n, key, pc).iterations)
     lat = float(np.median(times))
     rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "grad_mode": grad_mode,
-                 "budget": plan_config.budget_name(pc), "compute_dtype": cd, "n": n, "tasks": 1,
+                 "budget": plan_config.budget_name(pc), "check_every": check,
+                 "compute_dtype": cd, "n": n, "tasks": 1,
                  "first_call_s": first, "latency_ms": 1e3 * lat,
                  "latency_std_ms": 1e3 * float(np.std(times)), "iterations": iters,
                  "gflop_per_plan_max": flops.max_total / 1e9,
@@ -468,7 +474,7 @@ def plan_task() -> list[dict]:
       wall = float(np.median(times))
       rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode,
                    "grad_mode": grad_mode, "budget": plan_config.budget_name(pc),
-                   "compute_dtype": cd, "n": n,
+                   "check_every": check, "compute_dtype": cd, "n": n,
                    "tasks": b, "first_call_s": first, "plans_per_s": b / wall,
                    "gflop_per_plan_max": flops.max_total / 1e9,
                    "achieved_tflops": b * flops.max_total / wall / 1e12,

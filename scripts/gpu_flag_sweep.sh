@@ -3,7 +3,7 @@
 # graphs / command buffers: both workloads are bound by kernel launches on an H100,
 # BUILD_NOTES.md "Session 4"). One process per flag set; JSON rows go to stdout and,
 # with DEST set, to $DEST/flag_sweep.jsonl, each tagged with its XLA_FLAGS.
-#   DEST=$OUT PER_RUN_S=45 scripts/gpu_flag_sweep.sh   (at most 45 + 180 s per flag set)
+#   DEST=$OUT PER_RUN_S=45 scripts/gpu_flag_sweep.sh   (at most 45 + 270 s per flag set)
 # Needs no MuJoCo (the benchmark's train and plan tasks use synthetic voxels).
 set -u
 cd "$(dirname "$0")/.."
@@ -20,13 +20,16 @@ FLAG_SETS=${FLAG_SETS:-"default"}
 TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2"}
 # The paper's search budget and the shorter ones that fit issue 6's 20 ms for a 3-step
 # plan by session 13's H100 fit (3.7 ms + 0.42 ms per iteration at 10 instances, ~0.50
-# at 40): 10x40 measured 20.4 ms there; 40x30 and 20x35 are projected. float32 and
-# bfloat16 (1.2x faster plans on an H200, session 6). experiments/search_budget.py
-# measures what a budget costs in plan quality. Reverse mode only (forward mode gained
-# 1.05-1.14x at n = 3, sessions 5-6). Each (budget, dtype) compiles a plan and a
-# plan_batch: PLAN_RUN_S (default 4 PER_RUN_S).
-PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --compute_dtype=float32,bfloat16 --plan_budgets=10x100,10x40,40x30,20x35"}
-PLAN_RUN_S=${PLAN_RUN_S:-$((4 * PER_RUN_S))}
+# at 40): 10x40 measured 20.4 ms there; 40x30 is projected at 18.7 ms.
+# experiments/search_budget.py measures what a budget costs in plan quality. Each at
+# check_every 1 (the default) and 10 (one device->host stop test per 10 iterations:
+# session 1 measured 1,061 batched 3-step plans/s with 10, sessions 4 and 13 781-786
+# with 1, on different code), in float32 and bfloat16 (1.2x faster plans on an H200,
+# session 6). Reverse mode only (forward mode gained 1.05-1.14x at n = 3, sessions
+# 5-6). Each combination compiles a plan and a plan_batch: PLAN_RUN_S (default
+# 6 PER_RUN_S).
+PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --compute_dtype=float32,bfloat16 --plan_budgets=10x100,40x30,10x40 --plan_check_every=1,10"}
+PLAN_RUN_S=${PLAN_RUN_S:-$((6 * PER_RUN_S))}
 out=${DEST:+$DEST/flag_sweep.jsonl}
 IFS='|' read -r -a sets <<< "$FLAG_SETS"
 for f in "${sets[@]}"; do

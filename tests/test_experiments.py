@@ -219,11 +219,13 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   assert bad.returncode != 0 and "holds 25 vertices per state" in bad.stderr
   out = tmp_path / "plan.json"
   _run("benchmark.py", "--task=plan", "--plan_lengths=1", "--plan_batch=2", "--repeats=1",
-       "--plan_patience=1", "--grad_mode=reverse,forward", f"--out={out}")
+       "--plan_patience=1", "--grad_mode=reverse,forward", "--plan_check_every=1,3",
+       f"--out={out}")
   rows = json.load(open(out))["rows"]
-  assert [(r["task"], r["grad_mode"]) for r in rows] == [
-      ("plan", "reverse"), ("plan_batch", "reverse"), ("plan", "forward"),
-      ("plan_batch", "forward")]
+  assert [(r["task"], r["check_every"], r["grad_mode"]) for r in rows] == [
+      ("plan", 1, "reverse"), ("plan_batch", 1, "reverse"), ("plan", 1, "forward"),
+      ("plan_batch", 1, "forward"), ("plan", 3, "reverse"), ("plan_batch", 3, "reverse"),
+      ("plan", 3, "forward"), ("plan_batch", 3, "forward")]
   single = [r for r in rows if r["task"] == "plan"]
   assert all(r["latency_ms"] > 0 and 1 <= r["iterations"] <= 100 for r in single)
   # The config's (the paper's) budget, with the patience of --plan_patience.
