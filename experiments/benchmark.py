@@ -226,7 +226,7 @@ _SEEDS = flags.DEFINE_list("seeds", ["1"], "train: seeds trained side by side on
                             "first device (emdjax.train.multi; 1 = trainer.train's step)")
 _CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts: "
                                 "ModelConfig.conv_impl values to time")
-_SAMPLE_AHEAD = flags.DEFINE_list("sample_ahead", ["0"], "train_parts: TrainConfig."
+_SAMPLE_AHEAD = flags.DEFINE_list("sample_ahead", ["0"], "train/train_parts: TrainConfig."
                                    "sample_ahead values of the whole-step rows (0: each "
                                    "step samples its own batch)")
 _COMPUTE_DTYPE = flags.DEFINE_list("compute_dtype", ["float32"], "train/train_parts/plan: "
@@ -280,14 +280,15 @@ def train_task() -> list[dict]:
     key = jax.random.key(_SEED.value)
     first_s, times_s = _timed(lambda r: sample(jax.random.fold_in(key, r), split, vc, ac),
                               max(_REPEATS.value, 20))
-    for k, impl, seeds, cd in itertools.product(map(int, _STEPS_PER_CALL.value),
-                                                _CONV_IMPL.value, map(int, _SEEDS.value),
-                                                _COMPUTE_DTYPE.value):
+    for k, impl, seeds, cd, ahead in itertools.product(
+        map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, map(int, _SEEDS.value),
+        _COMPUTE_DTYPE.value, map(int, _SAMPLE_AHEAD.value)):
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
+      tc = dataclasses.replace(e.train, sample_ahead=ahead)
       sample_fn = lambda d, kk: augment.sample_batch(kk, d, vc, ac)
       if seeds == 1:
-        run = trainer.make_train_steps(mc, e.train, sample_fn, k)
-        state = [trainer.init_state(mc, e.train)]
+        run = trainer.make_train_steps(mc, tc, sample_fn, k)
+        state = [trainer.init_state(mc, tc)]
 
         def call(_, run=run, state=state):
           state[0], losses = run(state[0], split)
@@ -296,8 +297,8 @@ def train_task() -> list[dict]:
         from emdjax import parallel, rng  # pylint: disable=g-import-not-at-top
         from emdjax.train import multi  # pylint: disable=g-import-not-at-top
         mesh = parallel.make_mesh(jax.devices()[:1])
-        run = multi.make_multi_train_steps(mc, e.train, sample_fn, k, mesh)
-        one = trainer.init_state(mc, e.train)
+        run = multi.make_multi_train_steps(mc, tc, sample_fn, k, mesh)
+        one = trainer.init_state(mc, tc)
         # Placed as train_seeds places them: inputs with the shardings the outputs
         # get, or the second call compiles again (measured: a 5x slower "step").
         stacked, keys = parallel.shard_leading(
@@ -314,7 +315,7 @@ def train_task() -> list[dict]:
       per_step = float(np.median(times)) / k
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
              "steps_per_call": k, "conv_impl": impl, "compute_dtype": cd, "seeds": seeds,
-             "first_call_s": first,
+             "sample_ahead": ahead, "first_call_s": first,
              "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": _PAPER_STEPS * per_step / 60,
              "sample_batch_ms": 1e3 * float(np.median(times_s)),

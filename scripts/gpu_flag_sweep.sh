@@ -3,7 +3,7 @@
 # graphs / command buffers: both workloads are bound by kernel launches on an H100,
 # BUILD_NOTES.md "Session 4"). One process per flag set; JSON rows go to stdout and,
 # with DEST set, to $DEST/flag_sweep.jsonl, each tagged with its XLA_FLAGS.
-#   DEST=$OUT PER_RUN_S=45 scripts/gpu_flag_sweep.sh   (at most 45 + 270 s per flag set)
+#   DEST=$OUT PER_RUN_S=45 scripts/gpu_flag_sweep.sh   (at most 135 + 270 s per flag set)
 # Needs no MuJoCo (the benchmark's train and plan tasks use synthetic voxels).
 set -u
 cd "$(dirname "$0")/.."
@@ -17,7 +17,12 @@ DEST=${DEST:-}
 #   FLAG_SETS="default|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 #   FLAG_SETS="default|--xla_gpu_triton_gemm_any=true"
 FLAG_SETS=${FLAG_SETS:-"default"}
-TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2"}
+# The C4 step with its two untested levers for issue 5's 15 minutes: the batches of a
+# whole call drawn in one vmap before its steps (TrainConfig.sample_ahead; the sampler
+# was 0.30 of 1.71 ms on an H200, session 6) and bfloat16 operands (1.11x on an H200).
+# Four compiles: TRAIN_RUN_S (default 3 PER_RUN_S).
+TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2 --sample_ahead=0,200 --compute_dtype=float32,bfloat16"}
+TRAIN_RUN_S=${TRAIN_RUN_S:-$((3 * PER_RUN_S))}
 # The paper's search budget and the shorter ones that fit issue 6's 20 ms for a 3-step
 # plan by session 13's H100 fit (3.7 ms + 0.42 ms per iteration at 10 instances, ~0.50
 # at 40): 10x40 measured 20.4 ms there; 40x30 is projected at 18.7 ms.
@@ -35,7 +40,7 @@ IFS='|' read -r -a sets <<< "$FLAG_SETS"
 for f in "${sets[@]}"; do
   flags=$f; [ "$f" = "default" ] && flags=""
   for task in "$TRAIN_TASK" "$PLAN_TASK"; do
-    limit=$PER_RUN_S; [ "$task" = "$PLAN_TASK" ] && limit=$PLAN_RUN_S
+    limit=$TRAIN_RUN_S; [ "$task" = "$PLAN_TASK" ] && limit=$PLAN_RUN_S
     XLA_FLAGS="$flags" timeout "$limit" python3 experiments/benchmark.py $task 2>/dev/null |
       grep '^{' | python3 -c '
 import json, sys

@@ -170,7 +170,7 @@ fi
 if [ -f experiments/search_budget.py ] && [ "$(left)" -gt 120 ]; then
   log "search budget (plan quality vs iRprop- instances x iterations, GPU latency)"
   python3 experiments/search_budget.py --data="$DATA" --run="$WORK/runs/C4" \
-     --budgets=10x100,10x50,10x40,40x40 --kinds=1-0,2-0,3-0 --per_kind="$PER_KIND" \
+     --budgets=10x100,10x40,40x30,40x40 --kinds=1-0,2-0,3-0 --per_kind="$PER_KIND" \
      --time_plans=10 --out="$WORK/results" > "$WORK/results/search_budget.log" 2>&1
   log "search budget rc=$?"
 fi

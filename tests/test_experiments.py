@@ -234,6 +234,18 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   assert single[1]["gflop_per_plan_max"] > 3 * single[0]["gflop_per_plan_max"]
 
 
+def test_benchmark_train_task_times_each_sample_ahead(tmp_path):
+  out = tmp_path / "train.json"
+  _run("benchmark.py", "--task=train", "--grid=5", "--steps_per_call=2", "--repeats=1",
+       "--conv_impl=gemm", "--sample_ahead=0,2", f"--out={out}")
+  rows = json.load(open(out))["rows"]
+  assert [(r["task"], r["sample_ahead"], r["steps_per_call"]) for r in rows] == [
+      ("train", 0, 2), ("train", 2, 2)]
+  for r in rows:
+    assert r["steps_per_s"] > 0 and r["sample_batch_ms"] > 0
+    np.testing.assert_allclose(r["paper_schedule_min"], 1_250_000 / r["steps_per_s"] / 60)
+
+
 def test_solver_fidelity_writes_its_table_and_refuses_to_overwrite(tiny_data, tmp_path):
   out = tmp_path / "fid"
   _run("solver_fidelity.py", f"--data={tiny_data}", "--num=4", "--budgets=20:10,4:2",
