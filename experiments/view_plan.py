@@ -2,17 +2,22 @@ r"""Plan one task with a trained run, execute it in the simulator, and show it.
 
   python experiments/view_plan.py --data=data/default --run=runs/C4_s0 --kind=2-0 \
       --index=0 --out=outputs/plan.png            # headless: PNG of every state
+  python experiments/view_plan.py ... --video=outputs/plan.gif   # headless: the motion
   python experiments/view_plan.py ... --viewer     # MuJoCo viewer (needs a display)
 
 Closed-loop planning (Algorithm 2) of task ``index`` of subsequence type ``kind`` of
-the test split; the PNG shows the start, each executed state (with the action that
-was applied from it) and the goal as 3D meshes. ``--viewer`` opens MuJoCo's passive
-viewer on the cloth and steps through the same states.
+the test split, executed in C MuJoCo; the PNG shows the start, each executed state
+(with the action that was applied from it) and the goal as 3D meshes. ``--video``
+writes the executed manipulations as they move (one picture per animation frame by
+default, grasped vertices in red, the steps joined in one frame of reference) as a GIF
+(or MP4 where ffmpeg is). ``--viewer`` opens MuJoCo's passive viewer on the cloth and
+plays the same motion in real time.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import numpy as np
@@ -23,6 +28,8 @@ from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
 from emdjax.eval import planning, render, reports, runs
 from emdjax.model import emd
+from emdjax.sim import backends
+from emdjax.sim import manipulation
 
 _DATA = flags.DEFINE_string("data", None, "Dataset directory.", required=True)
 _RUN = flags.DEFINE_string("run", None, "Training workdir.", required=True)
@@ -31,29 +38,41 @@ _INDEX = flags.DEFINE_integer("index", 0, "Task index within the type.")
 _SPLIT = flags.DEFINE_string("split", "test", "Split to take the task from.")
 _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "Planner (default: the run's).")
 _OUT = flags.DEFINE_string("out", "outputs/plan.png", "Output PNG.")
-_VIEWER = flags.DEFINE_bool("viewer", False, "Open MuJoCo's viewer (needs a display).")
+_VIEWER = flags.DEFINE_bool("viewer", False, "Open MuJoCo's viewer (needs a display) and "
+                            "play the executed motion.")
+_VIDEO = flags.DEFINE_string("video", None, "Also write the executed motion to this .gif "
+                             "(or .mp4, with ffmpeg).")
+_VIDEO_EVERY = flags.DEFINE_integer("video_every", None, "Physics steps between recorded "
+                                    "frames (default: one animation frame, 1/24 s).")
+_VIDEO_FPS = flags.DEFINE_float("video_fps", 24.0, "Frames per second of the video "
+                                "(24 with the default --video_every: real time).")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of task selection and planning.")
 
 
-def _show_in_viewer(data_dir: str, states) -> None:
+def _show_in_viewer(config, frames, seconds_per_frame: float) -> None:
   import mujoco  # pylint: disable=g-import-not-at-top
   import mujoco.viewer  # pylint: disable=g-import-not-at-top
   from emdjax.sim import cloth  # pylint: disable=g-import-not-at-top
-  config = reports.sim_config(data_dir)
   model = cloth.build_model(config)
   data = mujoco.MjData(model)
   rest = cloth.vertex_rest_positions(model, config)
   with mujoco.viewer.launch_passive(model, data) as viewer:
-    for x in states:
+    for x in frames:
+      if not viewer.is_running():
+        break
       data.qpos[:] = (np.asarray(x, np.float64) - rest).ravel()
       mujoco.mj_forward(model, data)
       viewer.sync()
-      time.sleep(1.5)
+      time.sleep(seconds_per_frame)
 
 
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
+  if _VIDEO_EVERY.value is not None and _VIDEO_EVERY.value < 1:
+    raise app.UsageError(f"--video_every must be >= 1, got {_VIDEO_EVERY.value}")
+  if _VIDEO.value and os.path.splitext(_VIDEO.value)[1].lower() not in (".gif", ".mp4"):
+    raise app.UsageError(f"--video must end in .gif or .mp4, got {_VIDEO.value!r}")
   n, i = (int(s) for s in _KIND.value.split("-"))
   exp, params, _ = runs.load_run(_RUN.value)
   split = dataset.load(_DATA.value, _SPLIT.value)
@@ -62,7 +81,10 @@ def main(argv):
   k = min(_INDEX.value, len(tasks.seq_index) - 1)
   one = tasks_lib.Tasks(*(np.asarray(x)[k:k + 1] for x in tasks))
   pc = dataclasses.replace(exp.plan, mode=_MODE.value or exp.plan.mode)
-  batch_step = reports.make_batch_step(_DATA.value, "cpu")
+  sim_config = reports.sim_config(_DATA.value)
+  recorder = backends.RecordingSimulator(backends.CpuSimulator(sim_config), _VIDEO_EVERY.value)
+  batch_step = backends.make_batch_step_fn(recorder, strict=False,
+                                           grasp_period=reports.GRASP_PERIOD)
   # Record every executed state: wrap the simulator.
   states = [np.asarray(one.start_vertices[0])]
 
@@ -80,8 +102,17 @@ def main(argv):
                       titles + ["goal"], acts + [None])
   print(f"task {_KIND.value} #{k}: binary error to the goal {result.errors[0]:.4f}; "
         f"wrote {_OUT.value}")
-  if _VIEWER.value:
-    _show_in_viewer(_DATA.value, states)
+  if _VIDEO.value or _VIEWER.value:
+    frames, held, step = render.executed_trajectory(recorder.recorded)
+    every = _VIDEO_EVERY.value or manipulation.steps_per_frame(sim_config)
+    seconds = every * sim_config.timestep
+    if _VIDEO.value:
+      titles = [f"task {_KIND.value}: step {t + 1} of {n}" for t in step]
+      render.cloth_video(_VIDEO.value, frames, titles, held, fps=_VIDEO_FPS.value)
+      print(f"wrote {_VIDEO.value} ({len(frames)} frames, {seconds * 1e3:.1f} ms of "
+            f"simulation each)")
+    if _VIEWER.value:
+      _show_in_viewer(sim_config, frames, seconds)
 
 
 if __name__ == "__main__":

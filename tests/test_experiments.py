@@ -150,6 +150,16 @@ def test_view_plan_renders_headless(tiny_data, tmp_path):
   assert "binary error to the goal" in out
   with open(png, "rb") as f:
     assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  gif = tmp_path / "plan.gif"
+  out = _run("view_plan.py", f"--data={tiny_data}", f"--run={run}", "--kind=1-0",
+             f"--out={png}", f"--video={gif}", "--video_every=40")
+  frames = int(out.split(f"wrote {gif} (")[1].split(" frames")[0])
+  from PIL import Image
+  with Image.open(gif) as im:
+    assert im.format == "GIF" and im.n_frames == frames >= 1
+  bad = _run("view_plan.py", f"--data={tiny_data}", f"--run={run}", "--video=x.avi",
+             check=False)
+  assert bad.returncode != 0 and "--video must end in .gif or .mp4" in bad.stderr
 
 
 def test_mesh_triangles_cover_grid():
@@ -158,6 +168,28 @@ def test_mesh_triangles_cover_grid():
   assert tris.shape == (8, 3) and tris.min() == 0 and tris.max() == 8
   # Every quad's two triangles share its diagonal and together use its four corners.
   assert set(tris[0]) | set(tris[4]) == {0, 1, 3, 4}
+
+
+def test_cloth_video_writes_every_frame_and_refuses_bad_input(tmp_path):
+  from PIL import Image
+  from emdjax.eval import render
+  flat = cloth.flat_vertices(SimConfig(grid=3))
+  frames = np.stack([flat + [0.0, 0.0, 0.05 * k] for k in range(4)])
+  held = np.zeros(frames.shape[:2], bool)
+  held[:2, 0] = True
+  path = render.cloth_video(str(tmp_path / "v.gif"), frames, [f"f{k}" for k in range(4)],
+                            held, fps=10)
+  with Image.open(path) as im:
+    assert im.format == "GIF" and im.n_frames == 4
+  with pytest.raises(ValueError, match="must end in .gif or .mp4"):
+    render.cloth_video(str(tmp_path / "v.avi"), frames)
+  with pytest.raises(ValueError, match="frames must be"):
+    render.cloth_video(str(tmp_path / "w.gif"), frames[0])
+  with pytest.raises(ValueError, match="3 titles for 4 frames"):
+    render.cloth_video(str(tmp_path / "w.gif"), frames, ["a", "b", "c"])
+  with pytest.raises(ValueError, match="pinned must be"):
+    render.cloth_video(str(tmp_path / "w.gif"), frames, pinned=held[:2])
+  assert not (tmp_path / "w.gif").exists()
 
 
 def test_train_choice_picks_the_fastest_whole_step(tmp_path):

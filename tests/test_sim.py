@@ -231,6 +231,66 @@ def test_batch_equals_single(tiny_sim):
   assert list(both.grasped) == [True, True, False]
 
 
+def test_trajectory_records_the_motion_and_matches_simulate(tiny_sim):
+  flat = cloth.flat_vertices(TINY)
+  acts = np.array([[-0.7, -0.7, -0.7, -0.7, 0.3, 0.2],   # corner, 18 frames + settle
+                   [3.0, 3.0, 3.0, 3.0, 0.1, 0.1]])      # grasps nothing
+  start = np.stack([flat, flat])
+  plain = tiny_sim.simulate(start, acts)
+  result, rec = tiny_sim.trajectory(start, acts, every=5)
+  for field in plain._fields:  # the recording run is the simulation, bit for bit
+    np.testing.assert_array_equal(getattr(result, field), getattr(plain, field))
+  total = int(plain.world_steps[0])
+  assert rec.frames.shape == (len(rec.steps), 2, TINY.num_vertices, 3)
+  assert list(rec.steps) == list(range(0, total + 1, 5)) + ([total] if total % 5 else [])
+  np.testing.assert_array_equal(rec.frames[0], start)
+  np.testing.assert_array_equal(rec.frames[-1], plain.vertices)
+  np.testing.assert_array_equal(rec.frames[:, 1], np.broadcast_to(flat, rec.frames[:, 1].shape))
+  # The held corner follows the hand (within a few mm: it is pinned before each step,
+  # and the step's forces move it a little before the next pin): lifted by the lift
+  # height at 0.02 m/frame and carried by (0.3, 0.2).
+  corner = rec.frames[:, 0, 0]
+  move = int(rec.move_steps[0])
+  assert rec.move_steps[1] == 0 and move == manip.num_move_steps(np.hypot(0.3, 0.2), TINY)
+  during = rec.steps <= move
+  np.testing.assert_allclose(corner[during, 2].max(), TINY.rest_height + TINY.lift_height,
+                             atol=5e-3)
+  assert np.all(np.diff(corner[during, 2]) >= -5e-3)  # rising, then held at the top
+  np.testing.assert_allclose(corner[during][-1, :2], [-0.4, -0.5], atol=5e-3)
+  held = rec.held()
+  assert held.shape == (len(rec.steps), 2, TINY.num_vertices)
+  assert held[0, 0, 0] and not held[-1, 0].any() and not held[:, 1].any()
+  np.testing.assert_array_equal(held[0, 0], rec.pinned[0])
+  # One frame per animation frame by default.
+  _, rec1 = tiny_sim.trajectory(start[:1], acts[:1])
+  assert rec1.steps[1] == manip.steps_per_frame(TINY)
+  with pytest.raises(ValueError, match="every must be an integer >= 1"):
+    tiny_sim.trajectory(start, acts, every=0)
+
+
+def test_recording_simulator_keeps_each_executed_step(tiny_sim):
+  flat = cloth.flat_vertices(TINY)
+  rec = backends.RecordingSimulator(tiny_sim, every=7)
+  step = backends.make_batch_step_fn(rec, grasp_period=2.0)
+  a = np.array([[-0.7, -0.7, -0.7, -0.7, 0.3, 0.0]], np.float32)
+  nxt = step(flat[None], a)
+  np.testing.assert_array_equal(nxt, backends.make_batch_step_fn(tiny_sim)(flat[None], a))
+  g = nxt[0, -1, :2]  # the opposite corner, where the first step left it
+  step(nxt, np.array([[g[0], g[1], g[0], g[1], -0.2, 0.0]], np.float32))
+  assert len(rec.recorded) == 2 and all(r.grasped[0] for r in rec.recorded)
+  np.testing.assert_allclose(rec.recorded[1].frames[0, 0], nxt[0], atol=1e-6)
+  from emdjax.eval import render
+  frames, held, steps = render.executed_trajectory(rec.recorded)
+  n0 = len(rec.recorded[0].steps)
+  assert frames.shape[0] == n0 + len(rec.recorded[1].steps) and held.shape == frames.shape[:2]
+  assert list(np.unique(steps)) == [0, 1]
+  # The second step is drawn in the first one's frame of reference: it starts where the
+  # first ended.
+  np.testing.assert_allclose(frames[n0], frames[n0 - 1], atol=1e-5)
+  with pytest.raises(TypeError, match="cannot record"):
+    backends.RecordingSimulator(object())
+
+
 def test_divergence_is_flagged():
   cfg = dataclasses.replace(TINY, rest_speed=1e-6)  # nothing is ever "at rest"
   sim = backends.make_simulator(cfg, "cpu")
