@@ -6,7 +6,7 @@ On the CPU in about 10 minutes (2 cores): a small dataset from the C MuJoCo clot
 a small-width C4 model trained for a few hundred batches with the paper's Manhattan
 rule, then closed-loop planning of test tasks executed in the simulator, printed
 next to the do-nothing and dataset-action baselines, and figures (predictions, plans,
-training curves). Everything lands under ``--out`` (default outputs/quickstart); a
+a GIF of one executed plan, training curves). Everything lands under ``--out`` (default outputs/quickstart); a
 rerun resumes the dataset and the training run found there. It is a smoke-scale run:
 for the paper's numbers use the launchers with their defaults on a GPU.
 """
@@ -25,7 +25,7 @@ from absl import app, flags, logging
 from emdjax import configs, rng
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
-from emdjax.eval import figures, planning, prediction, runs
+from emdjax.eval import figures, planning, prediction, render, runs
 from emdjax.model import emd
 from emdjax.train import trainer
 
@@ -57,7 +57,7 @@ def main(argv):
   t_start = time.perf_counter()
   out = os.path.abspath(_OUT.value)
   os.makedirs(out, exist_ok=True)
-  from emdjax.sim import backends, generate  # pylint: disable=g-import-not-at-top
+  from emdjax.sim import backends, generate, manipulation  # pylint: disable=g-import-not-at-top
 
   # 1. Data.
   num_train, num_test, num_val = (int(s) for s in _SEQUENCES.value)
@@ -101,8 +101,10 @@ def main(argv):
   # 4. Closed-loop planning in the simulator.
   # Plans are made on the wrapped voxel view: grasps reach the cloth at their nearest
   # periodic image (reports.make_batch_step's default, BUILD_NOTES "Session 11").
-  batch_step = backends.make_batch_step_fn(backends.make_simulator(sim_config, "cpu"),
-                                          strict=False,
+  # The simulator records the motion (every second animation frame) for one video.
+  recorder = backends.RecordingSimulator(backends.make_simulator(sim_config, "cpu"),
+                                         every=2 * manipulation.steps_per_frame(sim_config))
+  batch_step = backends.make_batch_step_fn(recorder, strict=False,
                                           grasp_period=2 * exp.voxel.half_extent)
   all_tasks = tasks_lib.planning_tasks(test, kinds=((1, 0), (1, 1), (2, 0)),
                                        per_kind=_TASKS.value,
@@ -111,8 +113,10 @@ def main(argv):
   print("[4/4] closed-loop planning (binary error to the goal; lower is better):", flush=True)
   for (n, i), tasks in all_tasks.items():
     kind = f"{n}-{i}"
+    recorder.recorded.clear()
     res = planning.closed_loop_batch(model, params, tasks, batch_step, exp.voxel, exp.plan,
                                      rng.step_key(rng.stream(_SEED.value, "plan"), n * 10 + i))
+    executed = list(recorder.recorded)  # the planned steps, before the baselines run
     nothing = planning.do_nothing(tasks, exp.voxel)
     truth = planning.execute_actions(tasks, np.asarray(tasks.actions), batch_step, exp.voxel)
     report["planning"][kind] = {"planned": planning.summarize(res),
@@ -127,10 +131,16 @@ def main(argv):
                       np.asarray(planning.observe_batch(tasks.goal_vertices, exp.voxel)), list(res.actions),
                       list(res.predicted), list(res.achieved), errors=list(res.errors))
     figures.search_progress(os.path.join(out, f"search_{kind}.png"), res.search_losses[0])
+  # The last kind's first task as it was executed, moving (12 pictures per second of
+  # simulation, grasped vertices in red).
+  frames, held, step = render.executed_trajectory(executed)
+  render.cloth_video(os.path.join(out, f"plan_{kind}.gif"), frames,
+                     [f"task {kind}: executed step {t + 1} of {n}" for t in step], held, fps=12)
   with open(os.path.join(out, "report.json"), "w") as f:
     json.dump(report, f, indent=1)
   print(f"done in {time.perf_counter() - t_start:.0f} s. Outputs in {out}: report.json, "
-        f"predictions.png, plans_*.png, search_*.png, run_C4_small/curves.png, data/",
+        f"predictions.png, plans_*.png, search_*.png, plan_{kind}.gif, run_C4_small/curves.png, "
+        "data/",
         flush=True)
 
 
