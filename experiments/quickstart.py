@@ -110,13 +110,15 @@ def main(argv):
                                        per_kind=_TASKS.value,
                                        key=rng.step_key(rng.stream(_SEED.value, "eval"), 0))
   report = {"scores": scores, "planning": {}}
+  executed = {}
   print("[4/4] closed-loop planning (binary error to the goal; lower is better):", flush=True)
   for (n, i), tasks in all_tasks.items():
     kind = f"{n}-{i}"
     recorder.recorded.clear()
     res = planning.closed_loop_batch(model, params, tasks, batch_step, exp.voxel, exp.plan,
                                      rng.step_key(rng.stream(_SEED.value, "plan"), n * 10 + i))
-    executed = list(recorder.recorded)  # the planned steps, before the baselines run
+    # The planned steps as executed (before the baselines run), task 0's, for the video.
+    executed[kind] = (list(recorder.recorded), n, bool(np.any(res.moved[0])))
     nothing = planning.do_nothing(tasks, exp.voxel)
     truth = planning.execute_actions(tasks, np.asarray(tasks.actions), batch_step, exp.voxel)
     report["planning"][kind] = {"planned": planning.summarize(res),
@@ -131,9 +133,11 @@ def main(argv):
                       np.asarray(planning.observe_batch(tasks.goal_vertices, exp.voxel)), list(res.actions),
                       list(res.predicted), list(res.achieved), errors=list(res.errors))
     figures.search_progress(os.path.join(out, f"search_{kind}.png"), res.search_losses[0])
-  # The last kind's first task as it was executed, moving (12 pictures per second of
-  # simulation, grasped vertices in red).
-  frames, held, step = render.executed_trajectory(executed)
+  # A first task as it was executed, moving (12 pictures per second of simulation,
+  # grasped vertices in red): of the longest kind whose plan moved the cloth.
+  kind = next((k for k in reversed(executed) if executed[k][2]), kind)
+  recorded, n, _ = executed[kind]
+  frames, held, step = render.executed_trajectory(recorded)
   render.cloth_video(os.path.join(out, f"plan_{kind}.gif"), frames,
                      [f"task {kind}: executed step {t + 1} of {n}" for t in step], held, fps=12)
   with open(os.path.join(out, "report.json"), "w") as f:
