@@ -186,6 +186,7 @@ class CpuSimulator:
                                  nthread=min(self.nthread, todo.size))
       batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE.value)
       qpos, qvel = batch.bind("qpos"), batch.bind("qvel")
+      positions = lambda: np.asarray(qpos).reshape(todo.size, v, 3) + self.rest
       start = plan.vertices[todo] - self.rest  # [n, V, 3] qpos of the start state
       qpos[:] = start.reshape(todo.size, -1)
       qvel[:] = 0.0
@@ -194,7 +195,8 @@ class CpuSimulator:
       total = plan.total_steps[todo]
       disp = plan.actions[todo, 4:6]
       alive = np.ones(todo.size, bool)
-      for k in range(int(total.max())):
+      last = int(total.max())
+      for k in range(last):
         moving = np.nonzero((k < move) & alive)[0]
         if moving.size:
           offset, vel = manip.pin_targets(k, disp[moving], c)
@@ -211,13 +213,13 @@ class CpuSimulator:
         except mujoco.batch.SimulationError as e:
           alive[e.ids] = False
         steps_done[todo[active]] += 1
-        if every and ((k + 1) % every == 0 or k + 1 == int(total.max())):
+        if every and ((k + 1) % every == 0 or k + 1 == last):
           frame = out.copy()
-          frame[todo] = np.asarray(qpos).reshape(todo.size, v, 3) + self.rest
+          frame[todo] = positions()
           frames.append(frame)
           steps.append(k + 1)
       failed[todo] = ~alive
-      out[todo] = np.asarray(qpos).reshape(todo.size, v, 3) + self.rest
+      out[todo] = positions()
       speeds[todo] = np.linalg.norm(np.asarray(qvel).reshape(todo.size, v, 3), axis=-1).max(1)
     result = _checks(c, plan, out, speeds, failed, np.zeros(b, bool), steps_done)
     return result, frames, steps
