@@ -25,6 +25,29 @@ def mesh_triangles(grid: int) -> np.ndarray:
   return np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
 
 
+def _grid_of(num_vertices: int, what: str) -> int:
+  """The side of a square vertex grid of ``num_vertices``, or a ValueError naming ``what``."""
+  grid = math.isqrt(num_vertices)
+  if grid * grid != num_vertices:
+    raise ValueError(f"{what} must hold grid**2 vertices, got {num_vertices}")
+  return grid
+
+
+def _draw_cloth(ax, x: np.ndarray, tris: np.ndarray, centre, half: float, top: float,
+                title: str | None, fontsize: int) -> None:
+  """Draws one cloth state ``x [V, 3]`` as a mesh on a 3D axis, in a box of ``half``
+  metres around ``centre`` (xy) and ``top`` metres high."""
+  ax.plot_trisurf(x[:, 0], x[:, 1], x[:, 2], triangles=tris, color="tab:blue",
+                  edgecolor="navy", linewidth=0.1, alpha=0.85)
+  ax.set_xlim(centre[0] - half, centre[0] + half)
+  ax.set_ylim(centre[1] - half, centre[1] + half)
+  ax.set_zlim(0, top)
+  ax.set_box_aspect((2, 2, max(0.6, 2 * top / (2 * half))))
+  ax.view_init(elev=55, azim=-60)
+  if title is not None:
+    ax.set_title(title, fontsize=fontsize)
+
+
 def cloth_states(path: str, states: Sequence[np.ndarray], titles: Sequence[str] | None = None,
                  actions: Sequence[np.ndarray] | None = None) -> str:
   """One 3D panel per cloth state ``[V, 3]`` (grid mesh), with the action drawn.
@@ -35,28 +58,16 @@ def cloth_states(path: str, states: Sequence[np.ndarray], titles: Sequence[str] 
     titles: a title per panel.
     actions: per panel, an action ``[6]`` applied from that state (or None).
   """
-  v = np.asarray(states[0]).shape[0]
-  grid = math.isqrt(v)
-  if grid * grid != v:
-    raise ValueError(f"states must hold grid**2 vertices, got {v}")
-  tris = mesh_triangles(grid)
+  tris = mesh_triangles(_grid_of(np.asarray(states[0]).shape[0], "states"))
   fig = plt.figure(figsize=(3.2 * len(states), 3.2))
   for k, x in enumerate(states):
     x = np.asarray(x, np.float64)
     ax = fig.add_subplot(1, len(states), k + 1, projection="3d")
-    ax.plot_trisurf(x[:, 0], x[:, 1], x[:, 2], triangles=tris, color="tab:blue",
-                    edgecolor="navy", linewidth=0.1, alpha=0.85)
+    _draw_cloth(ax, x, tris, (0.0, 0.0), 1.0, 0.3, None if titles is None else titles[k], 8)
     if actions is not None and actions[k] is not None:
       a = np.asarray(actions[k], np.float64)
       for g in (a[0:2], a[2:4]):
         ax.quiver(g[0], g[1], 0.05, a[4], a[5], 0.0, color="red", arrow_length_ratio=0.1)
-    ax.set_xlim(-1, 1)
-    ax.set_ylim(-1, 1)
-    ax.set_zlim(0, 0.3)
-    ax.set_box_aspect((2, 2, 0.6))
-    ax.view_init(elev=55, azim=-60)
-    if titles is not None:
-      ax.set_title(titles[k], fontsize=8)
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   fig.savefig(path, dpi=110, bbox_inches="tight")
   plt.close(fig)
@@ -106,9 +117,7 @@ def cloth_video(path: str, frames: np.ndarray, titles: Sequence[str] | None = No
   frames = np.asarray(frames, np.float64)
   if frames.ndim != 3 or frames.shape[-1] != 3 or len(frames) == 0:
     raise ValueError(f"frames must be [T, V, 3] with T >= 1, got {frames.shape}")
-  grid = math.isqrt(frames.shape[1])
-  if grid * grid != frames.shape[1]:
-    raise ValueError(f"frames must hold grid**2 vertices, got {frames.shape[1]}")
+  grid = _grid_of(frames.shape[1], "frames")
   if titles is not None and len(titles) != len(frames):
     raise ValueError(f"{len(titles)} titles for {len(frames)} frames")
   if pinned is not None and np.shape(pinned) != frames.shape[:2]:
@@ -132,19 +141,11 @@ def cloth_video(path: str, frames: np.ndarray, titles: Sequence[str] | None = No
   def draw(k):
     ax.cla()
     x = frames[k]
-    ax.plot_trisurf(x[:, 0], x[:, 1], x[:, 2], triangles=tris, color="tab:blue",
-                    edgecolor="navy", linewidth=0.1, alpha=0.85)
+    _draw_cloth(ax, x, tris, centre, half, top, None if titles is None else titles[k], 9)
     if pinned is not None and np.any(pinned[k]):
       h = x[pinned[k]]
       ax.scatter(h[:, 0], h[:, 1], h[:, 2], color="red", s=12, depthshade=False)
-    ax.set_xlim(centre[0] - half, centre[0] + half)
-    ax.set_ylim(centre[1] - half, centre[1] + half)
-    ax.set_zlim(0, top)
     ax.set_zticks([0.0, round(top, 2)])
-    ax.set_box_aspect((2, 2, max(0.6, 2 * top / (2 * half))))
-    ax.view_init(elev=55, azim=-60)
-    if titles is not None:
-      ax.set_title(titles[k], fontsize=9)
     return []
 
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
