@@ -6,6 +6,9 @@
 # generate.log (the bar's states one per line, last 3,000 lines), progress.json, and
 # this machine's Warp kernel cache as warp/warp_cache.tgz.* (15 MiB pieces).
 #   GEN_LIMIT_S=420 BATCH=512 DEST=$OUT scripts/gpu_gen_probe.sh
+# PACK_DEST: where a generation that finished (rc 0) is packed as the float16 copy of
+# <= 15 MiB files that can travel home (experiments/pack_dataset.py; 23 MB for the
+# default dataset); unpack it here with `pack_dataset.py --unpack`.
 # GEN_FLAGS adds generate_data.py flags, e.g. the cheaper solver budget that session 13
 # proposes for the 10-minute goal: GEN_FLAGS="--solver_iterations=10 --ls_iterations=5"
 # (the carried cache then misses the line-search kernel, specialised on its count).
@@ -38,6 +41,11 @@ echo "Warp modules loaded from the cache: $(grep -c '(cached)' "$WORK.lines"), b
   "here: $(grep -c '(compiled)' "$WORK.lines")"
 grep 'generate:' "$DEST/generate.log" | tail -n 3
 grep -iv 'generate:\|module' "$DEST/generate.log" | tail -n 15
+if [ $rc -eq 0 ] && [ -n "${PACK_DEST:-}" ]; then
+  python3 experiments/pack_dataset.py --src="$WORK" --dst="$PACK_DEST" > "$DEST/pack.log" 2>&1
+  echo "pack rc=$? $(du -sh "$PACK_DEST" 2>/dev/null | cut -f1)"
+  cp "$WORK/meta.json" "$DEST/" 2>/dev/null
+fi
 cp "$WORK/progress.json" "$DEST/" 2>/dev/null && head -c 400 "$DEST/progress.json"; echo
 mkdir -p "$DEST/warp" && tar czf - -C ~/.cache warp 2>/dev/null |
   split -b 15M - "$DEST/warp/warp_cache.tgz."
