@@ -17,6 +17,8 @@
 set -u
 cd "$(dirname "$0")/.."
 export PYTHONPATH="$HOME/gpusite:$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1
+# Warp allocates its buffers beside XLA: XLA takes memory as needed, not 75 % up front.
+export XLA_PYTHON_CLIENT_PREALLOCATE=${XLA_PYTHON_CLIENT_PREALLOCATE:-false}
 GEN_LIMIT_S=${GEN_LIMIT_S:-420}
 BATCH=${BATCH:-512}
 DEST=${DEST:-/tmp/emdjax_gen_probe}
