@@ -42,6 +42,12 @@ def test_pack_unpack_roundtrip(tmp_path):
     np.testing.assert_array_equal(a.hands, b.hands)
     np.testing.assert_array_equal(a.vertices[:, 0], b.vertices[:, 0])  # exact
     np.testing.assert_allclose(a.vertices, b.vertices, rtol=0, atol=record["max_abs_error_m"])
+  # The generator reopens the rebuilt copy as complete (it has no progress.json): a run
+  # with the same spec returns at once instead of failing or writing.
+  assert not os.path.exists(os.path.join(out, "progress.json"))
+  again = dataset.DatasetWriter(out, {"a": 1}, 7, 3, 9, 2, SPLITS)
+  assert again.complete and again.chunks_done == again.num_chunks == 4
+  assert again.rejected == [0, 1, 2, 3]
   # Nothing is overwritten.
   with pytest.raises(FileExistsError):
     compact.pack(src, packed)

@@ -193,8 +193,13 @@ class DatasetWriter:
             f"choose another path or delete it")
       self.complete = meta.get("complete") is True
       self._meta = meta
-      progress = _read_json(os.path.join(path, "progress.json"))
-      self.rejected = [int(r) for r in progress["rejected"]]
+      if self.complete and "rejected_per_chunk" in meta:
+        # A complete dataset records its chunks in meta.json; a copy rebuilt by
+        # compact.unpack has no progress.json.
+        self.rejected = [int(r) for r in meta["rejected_per_chunk"]]
+      else:
+        progress = _read_json(os.path.join(path, "progress.json"))
+        self.rejected = [int(r) for r in progress["rejected"]]
       mode = "r" if self.complete else "r+"
       self._arrays = {n: np.load(os.path.join(path, f"{n}.npy"), mmap_mode=mode)
                       for n in _ARRAYS}
