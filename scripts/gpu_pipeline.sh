@@ -13,7 +13,7 @@
 # the end. GEN_FLAGS and TRAIN_FLAGS add flags to the generator and the trainer (a dry
 # run on a tiny cloth: GEN_FLAGS="--grid=5 --num_train=6 ..."; see BUILD_NOTES.md).
 # GEN_BACKEND=cpu (with the GEN_FLAGS it was made with) takes a dataset made here with
-# C MuJoCo and carried as .gpudata/data.tgz.*: complete, it is used as is (the
+# C MuJoCo and carried as .gpudata/data.tgz.* (or packed, as .gpudata/packed/): complete, it is used as is (the
 # generator checks that its parameters match and returns); evaluation still executes
 # plans in MJX warp.
 # GEN_LIMIT_S caps MJX generation (a measurement of its speed, issue 3); with
@@ -58,6 +58,14 @@ if ls .gpudata/data.tgz.* >/dev/null 2>&1 && [ ! -e "$gdest/data" ]; then
   mkdir -p "$gdest" && cat .gpudata/data.tgz.* | tar xzf - -C "$gdest" && \
     log "restored a carried dataset to $gdest/data:" \
       "$(tr -d ' \n' < "$gdest/data/progress.json" | cut -c1-40)"
+fi
+# A packed float16 copy carried as .gpudata/packed/ (experiments/pack_dataset.py's
+# output: the 23 MB a finished GPU generation brings home, gpu_gen_collect.sh) is
+# unpacked there instead; complete, the generator checks its parameters and returns.
+if [ -f .gpudata/packed/meta.json ] && [ ! -e "$gdest/data" ]; then
+  mkdir -p "$gdest" && python3 experiments/pack_dataset.py --unpack --src=.gpudata/packed \
+    --dst="$gdest/data" > "$WORK/results/unpack.log" 2>&1 &&
+    log "unpacked the carried dataset to $gdest/data: $(tail -n 1 "$WORK/results/unpack.log")"
 fi
 DATA="$WORK/data"
 
