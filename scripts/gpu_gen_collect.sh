@@ -6,7 +6,8 @@
 #                      and the packed copy's small files,
 #   dataset/vertices_part*.npy   the packed float16 vertices (a finished generation),
 #   or rawdata/data.tgz.*        the dataset directory as it stands (a generation still
-#                      running or cut off; the generator resumes from its chunks).
+#                      running or cut off; the generator resumes from its chunks);
+#                      RAW=0 skips it (a call that only reports progress).
 # Usage, one call after the one that started the probe:
 #   (GEN_LIMIT_S=900 BATCH=1024 WORK=/tmp/gen DEST=/tmp/genout PACK_DEST=/tmp/genpack \
 #     setsid nohup bash scripts/gpu_gen_probe.sh > /tmp/genprobe.out 2>&1 < /dev/null &
@@ -23,6 +24,7 @@ PROBE_DEST=${PROBE_DEST:-/tmp/genout}
 PACK_DEST=${PACK_DEST:-/tmp/genpack}
 PID_FILE=${PID_FILE:-/tmp/genprobe.pid}
 DEST=${DEST:?DEST must name the folder that goes home}
+RAW=${RAW:-1}
 alive() { [ -f "$PID_FILE" ] && kill -0 "$(cat "$PID_FILE")" 2> /dev/null; }
 end=$(( $(date +%s) + WAIT_S ))
 while [ "$(date +%s)" -lt "$end" ] && alive; do sleep 5; done
@@ -43,7 +45,7 @@ tar czf "$DEST/probe.tgz" --exclude=generate_raw.log -C "$(dirname "$PROBE_DEST"
   "$(basename "$PROBE_DEST")"
 if ls "$PACK_DEST"/vertices_part*.npy > /dev/null 2>&1 && [ "$running" = no ]; then
   mkdir -p "$DEST/dataset" && cp "$PACK_DEST"/vertices_part*.npy "$DEST/dataset/"
-elif [ -d "$WORK" ]; then
+elif [ -d "$WORK" ] && [ "$RAW" = 1 ]; then
   mkdir -p "$DEST/rawdata" &&
     tar czf - -C "$(dirname "$WORK")" "$(basename "$WORK")" |
     split -b 15M - "$DEST/rawdata/data.tgz."
