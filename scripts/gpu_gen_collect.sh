@@ -25,7 +25,12 @@ PACK_DEST=${PACK_DEST:-/tmp/genpack}
 PID_FILE=${PID_FILE:-/tmp/genprobe.pid}
 DEST=${DEST:?DEST must name the folder that goes home}
 RAW=${RAW:-1}
-alive() { [ -f "$PID_FILE" ] && kill -0 "$(cat "$PID_FILE")" 2> /dev/null; }
+# Alive: the process exists and is not a zombie (a parent that has not reaped it yet).
+alive() {
+  local st
+  st=$(cut -d' ' -f3 "/proc/$(cat "$PID_FILE" 2> /dev/null)/stat" 2> /dev/null)
+  [ -n "$st" ] && [ "$st" != Z ]
+}
 end=$(( $(date +%s) + WAIT_S ))
 while [ "$(date +%s)" -lt "$end" ] && alive; do sleep 5; done
 running=$(alive && echo yes || echo no)

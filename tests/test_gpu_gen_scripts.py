@@ -1,0 +1,91 @@
+"""scripts/gpu_gen_probe.sh + gpu_gen_collect.sh: a generation run in the background
+comes home within the device tool's file limits and unpacks to the same dataset.
+
+Run with the C MuJoCo backend on a 5 x 5 cloth (the scripts' MJX default is for the GPU).
+"""
+
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+
+import numpy as np
+import pytest
+
+from emdjax.data import dataset
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+GEN = "--backend=cpu --grid=5 --num_train=2 --num_test=2 --num_val=2 --chunk_size=2"
+
+pytestmark = pytest.mark.skipif(not shutil.which("bash"), reason="needs bash")
+
+
+def _env(tmp_path, **kw):
+  # python3 is this interpreter; HOME is private (the probe restores and packs ~/.cache/warp).
+  path = os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", "")
+  return {**os.environ, "PATH": path, "HOME": str(tmp_path / "home"), **kw}
+
+
+def _run(script, env):
+  return subprocess.run(["bash", os.path.join(ROOT, "scripts", script)], env=env,
+                        capture_output=True, text=True, timeout=300)
+
+
+def test_probe_packs_and_collect_brings_it_home(tmp_path):
+  (tmp_path / "home").mkdir()
+  work, probe, pack, dest = (str(tmp_path / n) for n in ("gen", "genout", "genpack", "out"))
+  pid = tmp_path / "probe.pid"
+  env = _env(tmp_path, GEN_LIMIT_S="200", BATCH="4", WORK=work, DEST=probe,
+             PACK_DEST=pack, GEN_FLAGS=GEN)
+  p = subprocess.Popen(["bash", os.path.join(ROOT, "scripts", "gpu_gen_probe.sh")], env=env,
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+  pid.write_text(str(p.pid))
+  out = _run("gpu_gen_collect.sh", _env(tmp_path, WAIT_S="200", WORK=work, PROBE_DEST=probe,
+                                         PACK_DEST=pack, DEST=dest, PID_FILE=str(pid)))
+  probe_out = p.communicate(timeout=60)[0]
+  assert p.returncode == 0, probe_out
+  assert "generate rc=0" in probe_out and "pack rc=0" in probe_out, probe_out
+  assert out.returncode == 0, out.stderr
+  assert "probe still running: no" in out.stdout
+  # What comes home: one tarball and the packed vertices (no raw chunks once finished).
+  files = sorted(os.path.relpath(os.path.join(d, f), dest)
+                 for d, _, fs in os.walk(dest) for f in fs)
+  assert files == ["dataset/vertices_part00.npy", "probe.tgz"], files
+  home = tmp_path / "home_copy"
+  with tarfile.open(os.path.join(dest, "probe.tgz")) as t:
+    t.extractall(home, filter="data")
+  small = home / "genout" / "pack_small"
+  assert sorted(os.listdir(small)) == ["actions.npy", "hands.npy", "meta.json"]
+  assert (home / "genout" / "generate.log").read_text().count("generate:") >= 1
+  shutil.copy(os.path.join(dest, "dataset", "vertices_part00.npy"), small)
+  rebuilt = str(tmp_path / "rebuilt")
+  subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "pack_dataset.py"),
+                  "--unpack", f"--src={small}", f"--dst={rebuilt}"], check=True,
+                 capture_output=True)
+  for split in ("train", "test", "validation"):
+    a, b = dataset.load(work, split), dataset.load(rebuilt, split)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_allclose(a.vertices, b.vertices, rtol=0, atol=1.4 * 2**-11)
+
+
+def test_collect_of_an_unfinished_run_brings_the_chunks(tmp_path):
+  # No probe alive (a stale pid file) and no packed copy: the dataset directory as it
+  # stands travels as rawdata pieces, unless RAW=0.
+  work = tmp_path / "gen"
+  work.mkdir()
+  (work / "progress.json").write_text('{"chunks_done": 1, "rejected": [0]}')
+  pid = tmp_path / "probe.pid"
+  pid.write_text("999999999")
+  kw = dict(WAIT_S="5", WORK=str(work), PROBE_DEST=str(tmp_path / "genout"),
+            PACK_DEST=str(tmp_path / "genpack"), PID_FILE=str(pid))
+  out = _run("gpu_gen_collect.sh", _env(tmp_path, DEST=str(tmp_path / "a"), **kw))
+  assert out.returncode == 0, out.stderr
+  assert sorted(os.listdir(tmp_path / "a")) == ["probe.tgz", "rawdata"]
+  with tarfile.open(tmp_path / "a" / "rawdata" / "data.tgz.aa") as t:
+    assert "gen/progress.json" in t.getnames()
+  out = _run("gpu_gen_collect.sh", _env(tmp_path, DEST=str(tmp_path / "b"), RAW="0", **kw))
+  assert out.returncode == 0 and os.listdir(tmp_path / "b") == ["probe.tgz"]
+  # DEST is required.
+  out = _run("gpu_gen_collect.sh", _env(tmp_path, **kw))
+  assert out.returncode != 0 and "DEST must name" in out.stderr
