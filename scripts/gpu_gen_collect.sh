@@ -23,6 +23,7 @@ WORK=${WORK:-/tmp/gen}
 PROBE_DEST=${PROBE_DEST:-/tmp/genout}
 PACK_DEST=${PACK_DEST:-/tmp/genpack}
 PID_FILE=${PID_FILE:-/tmp/genprobe.pid}
+PROBE_LOG=${PROBE_LOG:-/tmp/genprobe.out}  # the probe's stdout (its summary lines)
 DEST=${DEST:?DEST must name the folder that goes home}
 RAW=${RAW:-1}
 # Alive: the process exists and is not a zombie (a parent that has not reaped it yet).
@@ -35,7 +36,7 @@ end=$(( $(date +%s) + WAIT_S ))
 while [ "$(date +%s)" -lt "$end" ] && alive; do sleep 5; done
 running=$(alive && echo yes || echo no)
 echo "probe still running: $running"
-cat /tmp/genprobe.out 2>/dev/null | cut -c1-300 | tail -n 40
+cut -c1-300 "$PROBE_LOG" 2>/dev/null | tail -n 40
 # The bar's last states (the raw log is written as the generator runs).
 if [ -f "$PROBE_DEST/generate_raw.log" ]; then
   tr '\r' '\n' < "$PROBE_DEST/generate_raw.log" | grep -v '^[[:space:]]*$' |

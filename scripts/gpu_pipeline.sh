@@ -13,9 +13,9 @@
 # the end. GEN_FLAGS and TRAIN_FLAGS add flags to the generator and the trainer (a dry
 # run on a tiny cloth: GEN_FLAGS="--grid=5 --num_train=6 ..."; see BUILD_NOTES.md).
 # GEN_BACKEND=cpu (with the GEN_FLAGS it was made with) takes a dataset made here with
-# C MuJoCo and carried as .gpudata/data.tgz.* (or packed, as .gpudata/packed/): complete, it is used as is (the
-# generator checks that its parameters match and returns); evaluation still executes
-# plans in MJX warp.
+# C MuJoCo and carried as .gpudata/data.tgz.* (or packed, as .gpudata/packed/):
+# complete, it is used as is (the generator checks that its parameters match and
+# returns); evaluation still executes plans in MJX warp.
 # GEN_LIMIT_S caps MJX generation (a measurement of its speed, issue 3); with
 # FALLBACK=1 the carried .gpudata dataset is kept apart in $WORK/fallback/data, and a
 # generation cut off by the cap leaves training and evaluation to it (logged).
