@@ -446,13 +446,17 @@ def plan_task() -> list[dict]:
   base = pc
   budgets = _PLAN_BUDGETS.value or [plan_config.budget_name(base)]
   checks = [int(c) for c in _CHECK_EVERY.value] or [base.check_every]
+  # One task (and one batch of tasks per size) for every combination, so that the
+  # iteration counts and early stops of different budgets and flags compare.
+  start, goal = jax.device_put(vox()), jax.device_put(vox())
+  batches = {b: (jax.device_put(vox(b)), jax.device_put(vox(b)))
+             for b in map(int, _PLAN_BATCH.value)}
   for n, budget, check, grad_mode, cd in itertools.product(
       map(int, _PLAN_LENGTHS.value), budgets, checks, _GRAD_MODE.value, _COMPUTE_DTYPE.value):
     pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode,
                              check_every=check)
     model = emd.make_model(dataclasses.replace(e.model, compute_dtype=cd))
     flops = planner.plan_flops(e.model, n, pc)
-    start, goal = jax.device_put(vox()), jax.device_put(vox())
     first, times = _timed(lambda r: planner.plan(model, params, start, goal, n,
                                                  jax.random.fold_in(key, r), pc).plan,
                           max(_REPEATS.value, 20))
@@ -467,8 +471,7 @@ def plan_task() -> list[dict]:
                  "achieved_tflops": flops.max_total / lat / 1e12 * iters / pc.max_iterations,
                  "device": jax.devices()[0].device_kind})
     print(json.dumps(rows[-1]), flush=True)
-    for b in map(int, _PLAN_BATCH.value):
-      starts, goals = jax.device_put(vox(b)), jax.device_put(vox(b))
+    for b, (starts, goals) in batches.items():
       first, times = _timed(lambda r: planner.plan_batch(
           model, params, starts, goals, n, jax.random.split(jax.random.fold_in(key, r), b),
           pc).plan, _REPEATS.value)
