@@ -260,6 +260,10 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
       ("plan", 3, "forward"), ("plan_batch", 3, "forward")]
   single = [r for r in rows if r["task"] == "plan"]
   assert all(r["latency_ms"] > 0 and 1 <= r["iterations"] <= 100 for r in single)
+  # Every combination plans the same task with the same key, and check_every does not
+  # change a search: the iteration counts of check_every 1 and 3 agree per gradient mode.
+  iters = {(r["grad_mode"], r["check_every"]): r["iterations"] for r in single}
+  assert all(iters[(g, 1)] == iters[(g, 3)] for g in ("reverse", "forward")), iters
   # The config's (the paper's) budget, with the patience of --plan_patience.
   assert {r["budget"] for r in rows} == {"10x100p1"}
   # Forward mode counts (1 + 6 n) / 2 times the FLOPs of reverse mode per iteration.
