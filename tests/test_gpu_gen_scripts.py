@@ -1,9 +1,11 @@
-"""scripts/gpu_gen_probe.sh + gpu_gen_collect.sh: a generation run in the background
-comes home within the device tool's file limits and unpacks to the same dataset.
+"""The device scripts: gpu_gen_probe.sh + gpu_gen_collect.sh (a generation run in the
+background comes home within the device tool's file limits and unpacks to the same
+dataset), gpu_train_packed.sh (training on a carried packed dataset) and pieces.sh.
 
 Run with the C MuJoCo backend on a 5 x 5 cloth (the scripts' MJX default is for the GPU).
 """
 
+import json
 import os
 import shutil
 import subprocess
@@ -112,3 +114,44 @@ def test_tar_pieces_splits_at_15_mib_and_drops_stale_pieces(tmp_path):
   joined.write_bytes(b"".join((out / p).read_bytes() for p in pieces))
   with tarfile.open(joined) as t:
     assert t.extractfile("data/blob.bin").read() == payload
+
+
+def test_train_packed_brings_table3_and_checkpoint_home(tmp_path):
+  # scripts/gpu_train_packed.sh on a tiny packed dataset and a tiny model: what comes
+  # home is one results tarball (with Table 3 in range) and checkpoint pieces that load.
+  data, packed = tmp_path / "data", tmp_path / "packed"
+  py = lambda script, *a: subprocess.run(
+      [sys.executable, os.path.join(ROOT, "experiments", script), *a], check=True,
+      capture_output=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+  py("generate_data.py", f"--out={data}", *GEN.split(), "--progress=false")
+  py("pack_dataset.py", f"--src={data}", f"--dst={packed}")
+  dest = tmp_path / "out"
+  flags = ("--num_steps=4 --eval_every=2 --checkpoint_every=2 --features=2,2,2,2,2,4")
+  env = _env(tmp_path, PACKED=str(packed), WORK=str(tmp_path / "work"), DEST=str(dest),
+             TRAIN_S="200", EVAL_SPLITS="test", TRAIN_FLAGS=flags, JAX_PLATFORMS="cpu")
+  out = _run("gpu_train_packed.sh", env)
+  assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+  assert "train rc=0" in out.stdout and "evaluate prediction rc=0" in out.stdout
+  pieces = sorted(os.listdir(dest / "ckpt"))
+  assert pieces == ["C4_best.tgz.aa"] and sorted(os.listdir(dest)) == ["ckpt", "results.tgz"]
+  with tarfile.open(dest / "results.tgz") as t:
+    names = t.getnames()
+    table = json.load(t.extractfile("./table3.json"))
+  for name in ("./train.log", "./metrics.jsonl", "./curves.png", "./device.txt",
+               "./table3.md", "./eval_prediction.log"):
+    assert name in names, names
+  res = table["results"]["C4"]["test"]
+  assert all(0.0 <= res[m][p]["mean"] <= 1.0 for m in ("mse", "binary")
+             for p in ("rec_before", "rec_after", "pred"))
+  home = tmp_path / "home_run"
+  home.mkdir()
+  with tarfile.open(dest / "ckpt" / "C4_best.tgz.aa") as t:
+    t.extractall(home, filter="data")
+  from emdjax.eval import runs
+  exp, params, _ = runs.load_run(str(home))
+  assert exp.name.startswith("C4") and params is not None
+  # A missing packed dataset: a clear error, nothing written.
+  env["PACKED"], env["DEST"] = str(tmp_path / "none"), str(tmp_path / "out2")
+  out = _run("gpu_train_packed.sh", env)
+  assert out.returncode == 2 and "no packed dataset" in out.stderr
+  assert not (tmp_path / "out2").exists()

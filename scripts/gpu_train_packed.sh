@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# One device call that needs no MuJoCo: train a configuration (C4) on a dataset carried
+# packed (experiments/pack_dataset.py's float16 copy; the default dataset is 23 MB, so
+# it fits the device tool's 64 MiB carry), score Table 3 on it, and bring the results
+# and the validation-best checkpoint home.
+#   TRAIN_S=180 DEST=$OUT bash scripts/gpu_train_packed.sh   (carry .gpudata/packed)
+# Writes to DEST:
+#   results.tgz          logs, metrics.jsonl, curves.png, table3.* and device.txt; written
+#                        after training and again after evaluation, so a call cut off by
+#                        its limit still brings the training's numbers home
+#   ckpt/C4_best.tgz.*   the validation-best checkpoint in <= 15 MiB pieces (C4 is ~63
+#                        MiB: four full pieces and one small one); at home:
+#                        mkdir -p runs/C4_gpu && cat ckpt/C4_best.tgz.* | tar xzf - -C runs/C4_gpu
+# Settings: PACKED (default .gpudata/packed), WORK (/tmp/emdjax_train), CONFIG (C4),
+# TRAIN_S (training wall-clock limit, the trainer's clean stop), EVAL_SPLITS
+# (test,train), TRAIN_FLAGS (extra train.py flags; they come last, so they win).
+# A second call on the same warm machine resumes the run in $WORK (same flags).
+set -u
+source "$(dirname "${BASH_SOURCE[0]}")/pieces.sh"
+cd "$(dirname "$0")/.."
+PACKED=${PACKED:-.gpudata/packed}
+WORK=${WORK:-/tmp/emdjax_train}
+CONFIG=${CONFIG:-C4}
+TRAIN_S=${TRAIN_S:-180}
+EVAL_SPLITS=${EVAL_SPLITS:-test,train}
+DEST=${DEST:?set DEST, e.g. DEST=\$OUT}
+export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+if [ ! -f "$PACKED/meta.json" ]; then
+  echo "gpu_train_packed: no packed dataset at $PACKED (experiments/pack_dataset.py" \
+    "--src=DATASET --dst=$PACKED, then carry it)" >&2
+  exit 2
+fi
+R="$WORK/results"
+mkdir -p "$R" "$DEST"
+start=$(date +%s)
+say() { echo "[$(( $(date +%s) - start ))s] $*" | tee -a "$R/steps.log"; }
+pack_results() {
+  nvidia-smi --query-gpu=name,memory.total --format=csv > "$R/device.txt" 2>/dev/null ||
+    python3 -c "import jax; print(jax.devices()[0].device_kind)" > "$R/device.txt" 2>&1
+  tar czf "$DEST/results.tgz" -C "$R" .
+}
+say "device: $(nvidia-smi -L 2>/dev/null | head -1)"
+if [ ! -f "$WORK/data/meta.json" ]; then
+  python3 experiments/pack_dataset.py --unpack --src="$PACKED" --dst="$WORK/data" \
+    > "$R/unpack.log" 2>&1
+  say "unpack rc=$? $(tail -n 1 "$R/unpack.log" | cut -c1-200)"
+fi
+run="$WORK/runs/$CONFIG"
+python3 experiments/train.py --config="$CONFIG" --data="$WORK/data" --workdir="$run" \
+  --time_limit_s="$TRAIN_S" --eval_every=10000 --checkpoint_every=10000 --log_every=2000 \
+  --conv_impl=gemm --progress=false ${TRAIN_FLAGS:-} > "$R/train.log" 2>&1
+rc=$?
+say "train rc=$rc $(tail -n 2 "$R/train.log" | tr '\n' ' ' | cut -c1-400)"
+cp "$run/metrics.jsonl" "$run/curves.png" "$R/" 2>/dev/null
+pack_results
+[ $rc -eq 0 ] || exit $rc
+python3 experiments/evaluate_prediction.py --data="$WORK/data" --runs="$run" \
+  --splits="$EVAL_SPLITS" --out="$R" --overwrite > "$R/eval_prediction.log" 2>&1
+rc=$?
+say "evaluate prediction rc=$rc"
+cat "$R/table3.md" 2>/dev/null | head -30
+pack_results
+tar_pieces "$DEST/ckpt/${CONFIG}_best.tgz" "$run" checkpoints/best metrics.jsonl
+say "checkpoint: $(du -sh "$DEST/ckpt" | cut -f1) in $(ls "$DEST/ckpt" | wc -l) pieces"
+exit $rc
