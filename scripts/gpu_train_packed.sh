@@ -34,12 +34,10 @@ R="$WORK/results"
 mkdir -p "$R" "$DEST"
 start=$(date +%s)
 say() { echo "[$(( $(date +%s) - start ))s] $*" | tee -a "$R/steps.log"; }
-pack_results() {
-  nvidia-smi --query-gpu=name,memory.total --format=csv > "$R/device.txt" 2>/dev/null ||
-    python3 -c "import jax; print(jax.devices()[0].device_kind)" > "$R/device.txt" 2>&1
-  tar czf "$DEST/results.tgz" -C "$R" .
-}
-say "device: $(nvidia-smi -L 2>/dev/null | head -1)"
+pack_results() { tar czf "$DEST/results.tgz" -C "$R" .; }
+nvidia-smi --query-gpu=name,memory.total --format=csv > "$R/device.txt" 2>/dev/null ||
+  python3 -c "import jax; print(jax.devices()[0].device_kind)" > "$R/device.txt" 2>&1
+say "device: $(tail -n 1 "$R/device.txt")"
 if [ ! -f "$WORK/data/meta.json" ]; then
   python3 experiments/pack_dataset.py --unpack --src="$PACKED" --dst="$WORK/data" \
     > "$R/unpack.log" 2>&1
