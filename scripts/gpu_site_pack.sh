@@ -7,8 +7,8 @@
 # the last one unpacks everything into $HOME/gpusite (what the .gpuwheels route
 # installs), so later commands use `export PYTHONPATH=$HOME/gpusite:$PYTHONPATH`.
 # Wheels are unzipped as they are (no .data directories in these), minus warp's tests
-# and examples; nothing is compiled here. PIECE_MB sets the piece size (default 61:
-# room for the working tree and a Warp cache of a few MiB in the same call).
+# and examples; nothing is compiled here. PIECE_MB caps the piece size (default 61);
+# the pieces are of equal size, leaving room for the working tree and a Warp cache.
 set -euo pipefail
 root=$(git rev-parse --show-toplevel)
 cd "$root"
@@ -27,7 +27,15 @@ for w in "$tmp"/w/*.whl; do
 done
 rm -rf "$tmp/site/warp/tests" "$tmp/site/warp/examples"
 rm -rf .gpusite && mkdir -p .gpusite
-tar cf - -C "$tmp/site" . | xz -T0 -6 | split -b "${PIECE_MB:-61}M" - "$tmp/site.tar.xz."
+tar cf - -C "$tmp/site" . | xz -T0 -6 > "$tmp/site.tar.xz"
+# As few pieces as PIECE_MB allows, of equal size: the working tree grows with the
+# committed results (3.5 MB by session 19), and a 61 + 48 MiB split left the first
+# call 64 MiB over-full. Two 54 MiB halves leave ~10 MiB for the tree and a cache.
+total=$(stat -c %s "$tmp/site.tar.xz")
+max=$(( ${PIECE_MB:-61} * 1048576 ))
+count=$(( (total + max - 1) / max ))
+split -b $(( (total + count - 1) / count )) "$tmp/site.tar.xz" "$tmp/site.tar.xz."
+rm "$tmp/site.tar.xz"
 n=0
 for part in "$tmp"/site.tar.xz.*; do
   n=$((n + 1)); mkdir -p ".gpusite/p$n"; mv "$part" ".gpusite/p$n/"

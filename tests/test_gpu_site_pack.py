@@ -40,6 +40,10 @@ def test_pieces_unpack_to_the_wheels_contents(tmp_path):
                        capture_output=True, text=True, check=True)
   n = int(out.stdout.strip())
   assert n == 2 and (repo / ".gpusite" / "count").read_text().strip() == "2"
+  # Equal halves, not a full first piece and a remainder: each call has equal room.
+  sizes = [(repo / ".gpusite" / f"p{k}" / f"site.tar.xz.a{c}").stat().st_size
+           for k, c in ((1, "a"), (2, "b"))]
+  assert abs(sizes[0] - sizes[1]) <= 1 and max(sizes) <= 2 << 20, sizes
   home = tmp_path / "home"
   home.mkdir()
   env = {**os.environ, "HOME": str(home)}
