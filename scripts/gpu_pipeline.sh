@@ -126,23 +126,19 @@ choice=$(cat "$WORK/train_choice" 2>/dev/null)
 budget=$(( $(left) - EVAL_RESERVE_S ))
 [ $budget -lt 60 ] && budget=60
 log "train C4 for ${budget}s${TRAIN_XLA_FLAGS:+ (XLA_FLAGS=$TRAIN_XLA_FLAGS)}"
-# TRAIN_XLA_FLAGS: XLA flags for this stage only (e.g. command buffers a flag sweep found
+# Training, Table 3 and the validation-best checkpoint's export (float32 orbax, in files
+# of <= 15 MiB under $WORK/export/ckpt; at home:
+#   cat ckpt/C4_best.tgz.* | tar xzf - -C runs/C4   (then load_run("runs/C4") works)
+# are the one-call training script's stages, with the pipeline's intervals.
+# TRAIN_XLA_FLAGS: XLA flags for training only (e.g. command buffers a flag sweep found
 # faster); generation and evaluation keep the environment's.
-XLA_FLAGS="${TRAIN_XLA_FLAGS:-${XLA_FLAGS:-}}" \
-  python3 experiments/train.py --config=C4 --data="$DATA" --workdir="$WORK/runs/C4" \
-   --eval_every=2500 --checkpoint_every=2500 --log_every=500 --time_limit_s="$budget" \
-   --progress=false $choice ${TRAIN_FLAGS:-} > "$WORK/results/train.log" 2>&1
-log "train rc=$? $(tail -n 1 "$WORK/results/train.log")"
-cp "$WORK/runs/C4/metrics.jsonl" "$WORK/runs/C4/curves.png" "$WORK/results/" 2>/dev/null
-# The validation-best checkpoint, as is (float32 orbax, ~72 MB), in files of <= 15 MiB:
-#   cat ckpt/C4_best.tgz.* | tar xzf - -C runs/C4   (then load_run("runs/C4") works here)
-tar_pieces "$WORK/export/ckpt/C4_best.tgz" "$WORK/runs/C4" checkpoints/best metrics.jsonl
-log "checkpoint exported: $(du -sh "$WORK/export/ckpt" | cut -f1)"
-
-log "evaluate prediction"
-python3 experiments/evaluate_prediction.py --data="$DATA" --runs="$WORK/runs/C4" \
-   --splits=test,train --out="$WORK/results" > "$WORK/results/eval_prediction.log" 2>&1
-log "evaluate prediction rc=$?"
+DATA="$DATA" WORK="$WORK" DEST="$WORK/export" CONFIG=C4 TRAIN_S="$budget" \
+  EVAL_SPLITS=test,train EVAL_EVERY=2500 CKPT_EVERY=2500 LOG_EVERY=500 RESULTS_TGZ=0 \
+  TRAIN_FLAGS="$choice ${TRAIN_FLAGS:-}" bash scripts/gpu_train_packed.sh \
+  > "$WORK/results/train_stage.log" 2>&1
+log "train and evaluate prediction rc=$? $(grep -E 'train rc|evaluate prediction rc' \
+  "$WORK/results/steps.log" 2>/dev/null | cut -c1-300 | tr '\n' ' ')"
+log "checkpoint exported: $(du -sh "$WORK/export/ckpt" 2>/dev/null | cut -f1)"
 
 log "evaluate planning ($PER_KIND per kind, executed in MJX warp)"
 python3 experiments/evaluate_planning.py --data="$DATA" --runs="$WORK/runs/C4" \

@@ -13,7 +13,12 @@
 #                        mkdir -p runs/C4_gpu && cat ckpt/C4_best.tgz.* | tar xzf - -C runs/C4_gpu
 # Settings: PACKED (default .gpudata/packed), WORK (/tmp/emdjax_train), CONFIG (C4),
 # TRAIN_S (training wall-clock limit, the trainer's clean stop), EVAL_SPLITS
-# (test,train), TRAIN_FLAGS (extra train.py flags; they come last, so they win).
+# (test,train), TRAIN_FLAGS (extra train.py flags; they come last, so they win),
+# EVAL_EVERY / CKPT_EVERY / LOG_EVERY (10000 / 10000 / 2000 batches), TRAIN_XLA_FLAGS
+# (XLA_FLAGS for training only), DATA (a dataset directory used as it is instead of
+# unpacking PACKED) and RESULTS_TGZ (1; 0 leaves the results in $WORK/results only).
+# scripts/gpu_pipeline.sh runs its training stage through this script (DATA, 2,500-batch
+# intervals, RESULTS_TGZ=0, DEST=$WORK/export).
 # A second call on the same warm machine resumes the run in $WORK (same flags).
 set -u
 source "$(dirname "${BASH_SOURCE[0]}")/pieces.sh"
@@ -24,8 +29,12 @@ CONFIG=${CONFIG:-C4}
 TRAIN_S=${TRAIN_S:-180}
 EVAL_SPLITS=${EVAL_SPLITS:-test,train}
 DEST=${DEST:?set DEST, e.g. DEST=\$OUT}
+DATA=${DATA:-}
 export PYTHONPATH="$PWD:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-if [ ! -f "$PACKED/meta.json" ]; then
+if [ -n "$DATA" ] && [ ! -f "$DATA/meta.json" ]; then
+  echo "gpu_train_packed: DATA=$DATA is not a dataset directory (no meta.json)" >&2
+  exit 2
+elif [ -z "$DATA" ] && [ ! -f "$PACKED/meta.json" ]; then
   echo "gpu_train_packed: no packed dataset at $PACKED (experiments/pack_dataset.py" \
     "--src=DATASET --dst=$PACKED, then carry it)" >&2
   exit 2
@@ -34,25 +43,30 @@ R="$WORK/results"
 mkdir -p "$R" "$DEST"
 start=$(date +%s)
 say() { echo "[$(( $(date +%s) - start ))s] $*" | tee -a "$R/steps.log"; }
-pack_results() { tar czf "$DEST/results.tgz" -C "$R" .; }
+pack_results() { [ "${RESULTS_TGZ:-1}" = 0 ] || tar czf "$DEST/results.tgz" -C "$R" .; }
 nvidia-smi --query-gpu=name,memory.total --format=csv > "$R/device.txt" 2>/dev/null ||
   python3 -c "import jax; print(jax.devices()[0].device_kind)" > "$R/device.txt" 2>&1
 say "device: $(tail -n 1 "$R/device.txt")"
-if [ ! -f "$WORK/data/meta.json" ]; then
-  python3 experiments/pack_dataset.py --unpack --src="$PACKED" --dst="$WORK/data" \
-    > "$R/unpack.log" 2>&1
-  say "unpack rc=$? $(tail -n 1 "$R/unpack.log" | cut -c1-200)"
+if [ -z "$DATA" ]; then
+  DATA="$WORK/data"
+  if [ ! -f "$DATA/meta.json" ]; then
+    python3 experiments/pack_dataset.py --unpack --src="$PACKED" --dst="$DATA" \
+      > "$R/unpack.log" 2>&1
+    say "unpack rc=$? $(tail -n 1 "$R/unpack.log" | cut -c1-200)"
+  fi
 fi
 run="$WORK/runs/$CONFIG"
-python3 experiments/train.py --config="$CONFIG" --data="$WORK/data" --workdir="$run" \
-  --time_limit_s="$TRAIN_S" --eval_every=10000 --checkpoint_every=10000 --log_every=2000 \
+XLA_FLAGS="${TRAIN_XLA_FLAGS:-${XLA_FLAGS:-}}" \
+  python3 experiments/train.py --config="$CONFIG" --data="$DATA" --workdir="$run" \
+  --time_limit_s="$TRAIN_S" --eval_every="${EVAL_EVERY:-10000}" \
+  --checkpoint_every="${CKPT_EVERY:-10000}" --log_every="${LOG_EVERY:-2000}" \
   --conv_impl=gemm --progress=false ${TRAIN_FLAGS:-} > "$R/train.log" 2>&1
 rc=$?
 say "train rc=$rc $(tail -n 2 "$R/train.log" | tr '\n' ' ' | cut -c1-400)"
 cp "$run/metrics.jsonl" "$run/curves.png" "$R/" 2>/dev/null
 pack_results
 [ $rc -eq 0 ] || exit $rc
-python3 experiments/evaluate_prediction.py --data="$WORK/data" --runs="$run" \
+python3 experiments/evaluate_prediction.py --data="$DATA" --runs="$run" \
   --splits="$EVAL_SPLITS" --out="$R" --overwrite > "$R/eval_prediction.log" 2>&1
 rc=$?
 say "evaluate prediction rc=$rc"

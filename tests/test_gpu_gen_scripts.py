@@ -150,8 +150,25 @@ def test_train_packed_brings_table3_and_checkpoint_home(tmp_path):
   from emdjax.eval import runs
   exp, params, _ = runs.load_run(str(home))
   assert exp.name.startswith("C4") and params is not None
-  # A missing packed dataset: a clear error, nothing written.
+  # The pipeline's route (gpu_pipeline.sh): a dataset directory used as it is, the
+  # intervals as settings, the results left in $WORK/results and no tarball in DEST.
+  work2, dest2 = tmp_path / "work2", tmp_path / "out_pipe"
+  env2 = {**env, "DATA": str(data), "WORK": str(work2), "DEST": str(dest2),
+          "RESULTS_TGZ": "0", "EVAL_EVERY": "1", "CKPT_EVERY": "3", "LOG_EVERY": "1",
+          "TRAIN_FLAGS": "--num_steps=3 --features=2,2,2,2,2,4"}
+  out = _run("gpu_train_packed.sh", env2)
+  assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+  assert sorted(os.listdir(dest2)) == ["ckpt"] and not (work2 / "data").exists()
+  assert (work2 / "results" / "table3.json").exists()
+  with open(work2 / "runs" / "C4" / "metrics.jsonl") as f:
+    rows = [json.loads(line) for line in f]
+  evals = sorted({r["step"] for r in rows if any(k.startswith("val") for k in r)})
+  assert evals == [1, 2, 3], rows
+  # Bad input: a clear error that names it, nothing written.
+  env2["DATA"], env2["DEST"] = str(tmp_path / "nodata"), str(tmp_path / "out3")
+  out = _run("gpu_train_packed.sh", env2)
+  assert out.returncode == 2 and "not a dataset directory" in out.stderr
   env["PACKED"], env["DEST"] = str(tmp_path / "none"), str(tmp_path / "out2")
   out = _run("gpu_train_packed.sh", env)
   assert out.returncode == 2 and "no packed dataset" in out.stderr
-  assert not (tmp_path / "out2").exists()
+  assert not (tmp_path / "out2").exists() and not (tmp_path / "out3").exists()
