@@ -103,6 +103,17 @@ def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_
                              atol=1e-5)
   with open(out / "region_goal.png", "rb") as f:
     assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  # The grasp-on-cloth term joins the region costs (named in the provenance), and a bad
+  # weight is refused before anything is written.
+  out2 = tmp_path / "region_grasp"
+  _run("region_goal.py", f"--data={tiny_data}", f"--runs={tiny_run}", "--regions=left",
+       "--steps=1", "--num_instances=2", "--max_iterations=3", "--grasp_on_cloth=10",
+       f"--out={out2}")
+  assert "grasp on cloth 10.0" in (out2 / "region_goal.md").read_text()
+  bad = _run("region_goal.py", f"--data={tiny_data}", f"--runs={tiny_run}",
+             "--grasp_on_cloth=-1", f"--out={tmp_path / 'region_bad'}", check=False)
+  assert bad.returncode != 0 and "grasp_on_cloth must be a finite weight" in bad.stderr
+  assert not (tmp_path / "region_bad").exists()
 
 
 @pytest.fixture(scope="module")
