@@ -161,7 +161,8 @@ def main(argv):
                                  float(ex.plan_seconds.mean()), evals_of(ex.iterations), k)
           rows.append([split, row, kind, *cells])
           results.setdefault(split, {}).setdefault(row, {})[kind] = {
-              **metrics.summarize(errors), "plan_seconds_per_task": ex.plan_seconds.sum() / (k * n),
+              **metrics.summarize(errors), "errors": errors.tolist(),
+              "plan_seconds_per_task": ex.plan_seconds.sum() / (k * n),
               "round_seconds": ex.plan_seconds.tolist(),
               "mean_iterations": float(np.mean(ex.iterations))}
           print(f"[{split} {kind}] {row}: error {np.mean(errors):.4f}, "
@@ -173,7 +174,7 @@ def main(argv):
       rows.append([split, row, "all", *_summary_cells(
           errors, e["seconds"] / max(e["plans"], 1), float(np.mean(e["rounds"])),
           e["evals_of"](its), len(errors))])
-      results[split][row]["all"] = {**metrics.summarize(errors),
+      results[split][row]["all"] = {**metrics.summarize(errors), "errors": errors.tolist(),
                                     "plan_seconds_per_task": e["seconds"] / max(e["plans"], 1)}
     if _NOTHING.value and loaded:
       voxel_config = loaded[0][0].voxel
@@ -184,8 +185,11 @@ def main(argv):
         s = metrics.summarize(r.errors)
         rows.append([split, "do nothing", f"{n}-{i}", f"{s['mean']:.4f}", f"{s['std']:.4f}",
                      f"{s['median']:.4f}", "-", "-", "-", len(r.errors)])
-        results[split].setdefault("do nothing", {})[f"{n}-{i}"] = s
+        results[split].setdefault("do nothing", {})[f"{n}-{i}"] = {
+            **s, "errors": np.asarray(r.errors, np.float64).tolist()}
       s = metrics.summarize(np.concatenate(errs))
+      results[split]["do nothing"]["all"] = {
+          **s, "errors": np.concatenate(errs).astype(np.float64).tolist()}
       rows.append([split, "do nothing", "all", f"{s['mean']:.4f}", f"{s['std']:.4f}",
                    f"{s['median']:.4f}", "-", "-", "-", int(s["n"])])
   prov = tables.provenance([_SEED.value], extra={

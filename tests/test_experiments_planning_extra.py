@@ -66,6 +66,14 @@ def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):  # no
   assert kind == "fwd+bwd" and 10 <= int(evals) <= 1000 and int(evals) % 10 == 0
   res = json.load(open(out / "compare_planners.json"))["results"]["test"]
   assert len(res["C4 CEM"]["1-2"]["round_seconds"]) == 1  # one timed plan per round
+  # Per-task errors are kept, so compare_rows.py can pair two planners task by task.
+  for row in ("C4 CEM", "C4 iRprop-", "do nothing"):
+    cell = res[row]["1-0"]
+    assert len(cell["errors"]) == 1 and cell["errors"][0] == pytest.approx(cell["mean"])
+  paired = _run("compare_rows.py", f"--a={out / 'compare_planners.json'}",
+                "--a_row=C4 iRprop-", f"--b={out / 'compare_planners.json'}",
+                "--b_row=C4 CEM", f"--out={out}", "--stem=paired")
+  assert (out / "paired.md").exists(), paired
   # The do-nothing row scores the start state: a planner's error is a real number
   # in [0, 1] beside it, and "all" averages the kinds' tasks.
   nothing = [float(by[("do nothing", k)][3]) for k in ("1-0", "1-2")]
