@@ -145,6 +145,13 @@ def test_paired_compare_against_hand_computed_values():
   assert s[0]["a_mean"] == pytest.approx(0.2) and s[0]["b_mean"] == pytest.approx(0.65 / 3)
   assert np.isnan(s[1]["diff_se"]) and s[1]["b_better"] == 1
   assert s[2]["diff_mean"] == pytest.approx((d.sum() - 0.1) / 4)
+  # A table's own pooled "all" (compare_planners.py's) is not paired again: the pooled
+  # row still counts each task once.
+  a["results"]["test"]["C4"]["all"] = {"errors": [0.1, 0.2, 0.3, 0.5]}
+  b["results"]["test"]["C4 +grasp"]["all"] = {"errors": [0.05, 0.2, 0.4, 0.4]}
+  s2 = paired.compare(a, "C4", b, "C4 +grasp")
+  assert [(r["kind"], r["n"]) for r in s2] == [("1-0", 3), ("2-0", 1), ("all", 4)]
+  assert s2[-1]["diff_se"] == pytest.approx(s[2]["diff_se"])
   # Two rows of one table need no provenance check.
   both = _table4({"x": {"1-0": [0.1, 0.2]}, "y": {"1-0": [0.2, 0.2]}})
   assert paired.compare(both, "x", both, "y")[0]["diff_mean"] == pytest.approx(0.05)

@@ -46,8 +46,8 @@ def compare(a: dict, a_row: str, b: dict, b_row: str) -> list[dict[str, Any]]:
     a_row, b_row: row names (e.g. ``"C4"`` and ``"C4 +grasp"``).
 
   Returns:
-    One dict per (split, kind) both rows have, then one for all of them (``split``
-    and ``kind`` "all"): ``n``, ``a_mean``, ``b_mean``, ``diff_mean`` (b - a),
+    One dict per (split, kind) both rows have (a table's own kind "all" is left out),
+    then one for all of them (``split`` and ``kind`` "all"): ``n``, ``a_mean``, ``b_mean``, ``diff_mean`` (b - a),
     ``diff_se`` (standard error of the mean difference; NaN for one task),
     ``b_better`` / ``ties`` (tasks where b's error is lower / equal).
 
@@ -63,7 +63,9 @@ def compare(a: dict, a_row: str, b: dict, b_row: str) -> list[dict[str, Any]]:
   for split in ra:
     for kind, sa in ra[split].items():
       sb = rb.get(split, {}).get(kind)
-      if sb is None:
+      # A table's own pooled "all" (compare_planners.py writes one) repeats its kinds'
+      # tasks: pairing it too would count every task twice in the pooled row below.
+      if sb is None or kind == "all":
         continue
       if "errors" not in sa or "errors" not in sb:
         raise ValueError(f"row {a_row if 'errors' not in sa else b_row!r} has no per-task "
