@@ -65,6 +65,9 @@ _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing files.")
 _GRASP = flags.DEFINE_float(
     "grasp_on_cloth", 0.0, "Weight of the grasp-on-cloth cost added to every planner's "
     "loss (as evaluate_planning.py's flag; 0: the paper's loss). Rows get ' +grasp'.")
+_GRASP_R = flags.DEFINE_float(
+    "grasp_radius", None, "Radius of the grasp-on-cloth cost, metres from an occupied "
+    "column's centre (default: half a voxel). Rows get ' +grasp r=<cm>cm'.")
 
 HEADER = ["split", "planner", "kind", "mean", "std", "median", "ms per plan (per task)",
           "s per batched round", "evaluations per plan", "tasks"]
@@ -91,9 +94,10 @@ def _planner_fn(name: str, model, params, plan_config, costs=None):
   raise ValueError(f"--planners: unknown planner {name!r}; known: irprop, cem, random")
 
 
-def _row_name(run_label: str, planner_name: str, mode: str, grasp: bool = False) -> str:
+def _row_name(run_label: str, planner_name: str, mode: str, grasp: float = 0.0,
+              grasp_radius: float | None = None) -> str:
   return (f"{run_label} {LABELS[planner_name]}" + ("*" if mode == "voxel" else "") +
-          (" +grasp" if grasp else ""))
+          reports.grasp_suffix(grasp, grasp_radius))
 
 
 def _summary_cells(errors, seconds_per_task, round_seconds, evals, k):
@@ -108,7 +112,7 @@ def main(argv):
   if not _OVERWRITE.value:  # before any work (tables.write would, but at the end)
     tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{e}")
                             for e in ("md", "csv", "json")])
-  reports.check_grasp_weight(_GRASP.value)
+  reports.check_grasp_weight(_GRASP.value, _GRASP_R.value)
   kinds = tasks_lib.parse_kinds(_KINDS.value)
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   loaded = [runs.load_run(w) for w in _RUNS.value]
@@ -132,10 +136,10 @@ def main(argv):
       plan_config = dataclasses.replace(exp.plan, mode=mode)
       observe = functools.partial(planning.observe_batch, voxel_config=exp.voxel)
       score_config = dataclasses.replace(exp.voxel, occlusion=False)
-      costs = reports.planning_costs(mode, exp.voxel, _GRASP.value)
+      costs = reports.planning_costs(mode, exp.voxel, _GRASP.value, _GRASP_R.value)
       for name in _PLANNERS.value:
         fn, evals_of = _planner_fn(name, model, params, plan_config, costs)
-        row = _row_name(label, name, mode, bool(_GRASP.value))
+        row = _row_name(label, name, mode, _GRASP.value, _GRASP_R.value)
         warm: set = set()
         for (n, i), tasks in all_tasks.items():
           t0 = time.perf_counter()

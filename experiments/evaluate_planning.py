@@ -40,6 +40,9 @@ _GRASP = flags.DEFINE_float(
     "grasp_on_cloth", 0.0, "Weight of the grasp-on-cloth cost (first step's grasps on "
     "the observed cloth; beyond the paper) added to the planning loss; 0: the paper's "
     "loss. Its rows are named '<run> +grasp'.")
+_GRASP_R = flags.DEFINE_float(
+    "grasp_radius", None, "Radius of the grasp-on-cloth cost, metres from an occupied "
+    "column's centre (default: half a voxel); rows '<run> +grasp r=<cm>cm'.")
 
 _BUDGET = flags.DEFINE_string(
     "plan_budget", None, "Search budget INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL] "
@@ -57,12 +60,14 @@ def main(argv):
   logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
   if _BUDGET.value is not None:  # a bad spec fails here, before any work
     plan_config.parse_budget(_BUDGET.value)
+  reports.check_grasp_weight(_GRASP.value, _GRASP_R.value)
   fig_dir = os.path.join(_OUT.value, "figures") if _FIGURES.value else None
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   results, timing = reports.planning_report(
       _DATA.value, _RUNS.value, lambda e: _PLANNERS.value, _SPLITS.value, _PER_KIND.value,
       _BASELINES.value, batch_step, _SEED.value, fig_dir, _FIGURES.value,
-      grasp_on_cloth=_GRASP.value, plan_budget=_BUDGET.value, warm_start=_WARM.value)
+      grasp_on_cloth=_GRASP.value, plan_budget=_BUDGET.value, warm_start=_WARM.value,
+      grasp_radius=_GRASP_R.value)
   times = (reports.plan_times(_RUNS.value, _DATA.value, lambda e: _PLANNERS.value,
                               count=_TIMES.value, seed=_SEED.value, plan_budget=_BUDGET.value)
            if _TIMES.value and _RUNS.value else {})

@@ -55,6 +55,9 @@ _GRASP = flags.DEFINE_float(
     "grasp_on_cloth", 0.0, "Weight of the grasp-on-cloth cost (the first step's grasp "
     "points on an occupied column of the observed state; as evaluate_planning.py's flag; "
     "0: off).")
+_GRASP_R = flags.DEFINE_float(
+    "grasp_radius", None, "Radius of the grasp-on-cloth cost, metres from an occupied "
+    "column's centre (default: half a voxel).")
 _INSTANCES = flags.DEFINE_integer("num_instances", 0, "Planner instances (0: the run's).")
 _ITERS = flags.DEFINE_integer("max_iterations", 0, "Planner iterations (0: the run's).")
 _RECOVERY = flags.DEFINE_float("recovery_threshold", 0.0, "Replan a step more when a "
@@ -146,7 +149,7 @@ def main(argv):
   paths = [os.path.join(_OUT.value, f"region_goal.{e}") for e in ("md", "csv", "json", "png")]
   if not _OVERWRITE.value and any(os.path.exists(p) for p in paths):
     raise FileExistsError(f"refusing to overwrite files in {_OUT.value}; pass --overwrite")
-  reports.check_grasp_weight(_GRASP.value)
+  reports.check_grasp_weight(_GRASP.value, _GRASP_R.value)
   exp, params, _ = runs.load_run(_RUNS.value[0])
   plan_config = dataclasses.replace(
       exp.plan, num_instances=_INSTANCES.value or exp.plan.num_instances,
@@ -173,7 +176,8 @@ def main(argv):
         r = np.full(2, _REACH.value, np.float32)
         terms += (costs_lib.reach_box(-r - o[:2], r - o[:2], _REACH_WEIGHT.value),)
       if _GRASP.value:
-        terms += (costs_lib.grasp_on_cloth(vc.shape, vc.half_extent, weight=_GRASP.value),)
+        terms += (costs_lib.grasp_on_cloth(vc.shape, vc.half_extent, weight=_GRASP.value,
+                                           radius=_GRASP_R.value),)
       return terms
 
     observe = lambda v: voxel.observe(v, vc)  # noqa: E731
@@ -219,7 +223,9 @@ def main(argv):
       "dataset": os.path.abspath(_DATA.value), "simulator": _BACKEND.value,
       "run": os.path.abspath(_RUNS.value[0]),
       "weights": f"outside {_OUTSIDE.value}, keep {_KEEP.value}" +
-                 (f", grasp on cloth {_GRASP.value}" if _GRASP.value else "")})
+                 (f", grasp on cloth {_GRASP.value}" if _GRASP.value else "") +
+                 (f" (radius {_GRASP_R.value} m)" if _GRASP.value and
+                  _GRASP_R.value is not None else "")})
   notes = ["Rows '(scripted fold)': the hand-made fold (both hands on the far edge's "
            "corners, moved across the cloth) executed in the same simulator, a reference "
            "for what the region allows.",

@@ -190,3 +190,21 @@ def test_grasp_period_must_match_each_runs_viewport():
   # Not unwrapping, or a plain callable: nothing to check.
   reports.check_grasp_period(backends.make_batch_step_fn(None, grasp_period=None), narrow, "C4")
   reports.check_grasp_period(lambda v, a: v, narrow, "C4")
+
+
+def test_planning_costs_carry_the_grasp_radius_and_name_it():
+  from emdjax import configs  # pylint: disable=g-import-not-at-top
+  from emdjax.eval import reports  # pylint: disable=g-import-not-at-top
+  vc = configs.VoxelConfig()  # 32 voxels over 2 m: half a voxel is 0.03125 m
+  assert reports.planning_costs("latent", vc, 0.0, 0.02) is None
+  by_name = {t.name: t for t in reports.planning_costs("latent", vc, 5.0)}
+  assert float(by_name["grasp_on_cloth"].data[2]) == pytest.approx(0.03125)
+  by_name = {t.name: t for t in reports.planning_costs("latent", vc, 5.0, 0.02)}
+  assert float(by_name["grasp_on_cloth"].data[2]) == pytest.approx(0.02)
+  assert float(by_name["grasp_on_cloth"].weight) == 5.0
+  assert reports.row_suffix("voxel", 5.0, grasp_radius=0.02) == "* +grasp r=2cm"
+  assert reports.row_suffix("latent", 5.0) == " +grasp"
+  assert reports.row_suffix("latent", 0.0, grasp_radius=0.02) == ""
+  for bad in (-0.01, float("inf")):
+    with pytest.raises(ValueError, match="grasp_radius must be a finite number"):
+      reports.planning_costs("latent", vc, 5.0, bad)

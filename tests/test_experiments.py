@@ -122,6 +122,7 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   assert set(plan) == {"C4 +grasp +warm @3x4"}
   assert all(0.0 <= s["mean"] <= 1.0 for s in plan["C4 +grasp +warm @3x4"].values())
   for flag, msg in (("--grasp_on_cloth=-1", "grasp_on_cloth must be a finite weight"),
+                    ("--grasp_radius=nan", "grasp_radius must be a finite number"),
                     ("--plan_budget=3by4", "INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL], e.g. 10x100 (the paper's) or "
                      "10x100p10r0.01, got '3by4'")):
     proc = _run("evaluate_planning.py", f"--data={tiny_data}", f"--runs={run}", flag,

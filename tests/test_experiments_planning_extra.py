@@ -85,6 +85,11 @@ def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):  # no
        "--grasp_on_cloth=5", "--do_nothing=false", "--stem=grasp", f"--out={out}")
   got = {r[1] for r in _csv_rows(out / "grasp.csv")[1:]}
   assert got == {"C4 iRprop- +grasp", "C4 CEM +grasp"}
+  # A radius other than the default half voxel is named in the row.
+  _run("compare_planners.py", *args[:-1], "--planners=irprop", "--kinds=1-0",
+       "--grasp_on_cloth=5", "--grasp_radius=0.02", "--do_nothing=false",
+       "--stem=grasp_r", f"--out={out}")
+  assert {r[1] for r in _csv_rows(out / "grasp_r.csv")[1:]} == {"C4 iRprop- +grasp r=2cm"}
 
 
 def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_path):  # noqa: F811
@@ -116,12 +121,15 @@ def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_
   out2 = tmp_path / "region_grasp"
   _run("region_goal.py", f"--data={tiny_data}", f"--runs={tiny_run}", "--regions=left",
        "--steps=1", "--num_instances=2", "--max_iterations=3", "--grasp_on_cloth=10",
-       f"--out={out2}")
-  assert "grasp on cloth 10.0" in (out2 / "region_goal.md").read_text()
-  bad = _run("region_goal.py", f"--data={tiny_data}", f"--runs={tiny_run}",
-             "--grasp_on_cloth=-1", f"--out={tmp_path / 'region_bad'}", check=False)
-  assert bad.returncode != 0 and "grasp_on_cloth must be a finite weight" in bad.stderr
-  assert not (tmp_path / "region_bad").exists()
+       "--grasp_radius=0.02", f"--out={out2}")
+  assert "grasp on cloth 10.0 (radius 0.02 m)" in (out2 / "region_goal.md").read_text()
+  for flags, msg in ((["--grasp_on_cloth=-1"], "grasp_on_cloth must be a finite weight"),
+                     (["--grasp_on_cloth=1", "--grasp_radius=-0.01"],
+                      "grasp_radius must be a finite number of metres")):
+    bad = _run("region_goal.py", f"--data={tiny_data}", f"--runs={tiny_run}", *flags,
+               f"--out={tmp_path / 'region_bad'}", check=False)
+    assert bad.returncode != 0 and msg in bad.stderr
+    assert not (tmp_path / "region_bad").exists()
 
 
 @pytest.fixture(scope="module")

@@ -121,13 +121,16 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
                     batch_step, seed: int, figure_dir: str | None = None,
                     num_figures: int = 0, log=print,
                     grasp_on_cloth: float = 0.0, plan_budget: str | None = None,
-                    warm_start: bool = False) -> tuple[dict, dict]:
+                    warm_start: bool = False,
+                    grasp_radius: float | None = None) -> tuple[dict, dict]:
   """Closed-loop planning of every run with its planners, and the baselines.
 
   Args:
     planners_for: ``f(experiment) -> list of modes`` ("latent", "voxel").
     grasp_on_cloth: weight of ``costs.grasp_on_cloth`` added to the paper's planning
       loss (0: the paper's loss alone); its rows are named ``<row> +grasp``.
+    grasp_radius: that cost's radius in metres (None: half a voxel, the cost's
+      default); rows ``<row> +grasp r=<cm>cm``.
     plan_budget: ``"IxT[pP][rR]"``: every run searches with I instances x up to T
       iterations (and patience P, stall tolerance R where given) instead of its
       config's (``plan.config.with_budget``); rows ``<row> @IxT[pP][rR]``.
@@ -138,7 +141,7 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
     ``({split: {row: {kind: summary}}}, {row: {kind: planning seconds per task}})``;
     voxel-planner rows are named ``<config>*`` as in the paper.
   """
-  check_grasp_weight(grasp_on_cloth)
+  check_grasp_weight(grasp_on_cloth, grasp_radius)
   loaded = [runs.load_run(w) for w in workdirs]
   labels = _labels([l[0] for l in loaded])
   voxel_config = loaded[0][0].voxel if loaded else configs.VoxelConfig()
@@ -169,11 +172,12 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
       for label, model, (exp, params, _) in zip(labels, models, loaded):
         for mode in planners_for(exp):
           pc = run_plan_config(exp, mode, plan_budget, warm_start)
-          row = label + row_suffix(mode, grasp_on_cloth, plan_budget, pc.warm_start)
+          row = label + row_suffix(mode, grasp_on_cloth, plan_budget, pc.warm_start,
+                                   grasp_radius)
           out = planning.closed_loop_batch(
               model, params, tasks, batch_step, exp.voxel, pc,
               rng.step_key(rng.stream(seed, "plan"), 10 * n + i),
-              costs=planning_costs(mode, exp.voxel, grasp_on_cloth))
+              costs=planning_costs(mode, exp.voxel, grasp_on_cloth, grasp_radius))
           res.setdefault(row, {})[kind] = planning.summarize(out)
           timing.setdefault(row, {})[kind] = out.plan_seconds / max(k, 1)
           if figure_dir and num_figures and split == splits[0]:
@@ -184,13 +188,14 @@ def planning_report(data: str, workdirs, planners_for, splits, per_kind: int, ba
 
 
 def row_suffix(mode: str, grasp_on_cloth: float = 0.0, plan_budget: str | None = None,
-               warm_start: bool = False) -> str:
-  """What a planning row adds to its run's label: ``*`` (voxel planner), `` +grasp``,
-  `` +warm`` (warm-started replanning), `` @IxT[pP][rR]`` (a search budget other than
-  the run's, ``plan.config.parse_budget``)."""
+               warm_start: bool = False, grasp_radius: float | None = None) -> str:
+  """What a planning row adds to its run's label: ``*`` (voxel planner), `` +grasp``
+  (`` +grasp r=<cm>cm`` with a radius given), `` +warm`` (warm-started replanning),
+  `` @IxT[pP][rR]`` (a search budget other than the run's,
+  ``plan.config.parse_budget``)."""
   budget = ("" if plan_budget is None else
             " @" + plan_config_lib.format_budget(plan_config_lib.parse_budget(plan_budget)))
-  return (("*" if mode == "voxel" else "") + (" +grasp" if grasp_on_cloth else "") +
+  return (("*" if mode == "voxel" else "") + grasp_suffix(grasp_on_cloth, grasp_radius) +
           (" +warm" if warm_start else "") + budget)
 
 
@@ -201,20 +206,35 @@ def run_plan_config(exp, mode: str, plan_budget: str | None = None, warm_start: 
   return pc if plan_budget is None else plan_config_lib.with_budget(pc, plan_budget)
 
 
-def check_grasp_weight(grasp_on_cloth: float) -> None:
-  """Raises ValueError unless the grasp-on-cloth weight is finite and >= 0."""
+def check_grasp_weight(grasp_on_cloth: float, grasp_radius: float | None = None) -> None:
+  """Raises ValueError unless the grasp-on-cloth weight is finite and >= 0 and its
+  radius (metres; None: the cost's default) is finite and >= 0."""
   if not (math.isfinite(grasp_on_cloth) and grasp_on_cloth >= 0):
     raise ValueError(f"grasp_on_cloth must be a finite weight >= 0, got {grasp_on_cloth!r}")
+  if grasp_radius is not None and not (math.isfinite(grasp_radius) and grasp_radius >= 0):
+    raise ValueError(f"grasp_radius must be a finite number of metres >= 0, got "
+                     f"{grasp_radius!r}")
 
 
-def planning_costs(mode: str, voxel_config, grasp_on_cloth: float):
+def grasp_suffix(grasp_on_cloth: float, grasp_radius: float | None = None) -> str:
+  """`` +grasp`` for a non-zero grasp-on-cloth weight, `` +grasp r=<cm>cm`` with a
+  radius given; empty for weight 0."""
+  if not grasp_on_cloth:
+    return ""
+  return " +grasp" + ("" if grasp_radius is None else f" r={100 * grasp_radius:g}cm")
+
+
+def planning_costs(mode: str, voxel_config, grasp_on_cloth: float,
+                   grasp_radius: float | None = None):
   """The paper's loss for ``mode``, plus ``costs.grasp_on_cloth`` with weight
-  ``grasp_on_cloth`` when that is non-zero; None (the planners' default) otherwise."""
-  check_grasp_weight(grasp_on_cloth)
+  ``grasp_on_cloth`` (and radius ``grasp_radius`` metres; None: half a voxel) when the
+  weight is non-zero; None (the planners' default) otherwise."""
+  check_grasp_weight(grasp_on_cloth, grasp_radius)
   if not grasp_on_cloth:
     return None
   return costs_lib.default_costs(mode) + (costs_lib.grasp_on_cloth(
-      voxel_config.shape, voxel_config.half_extent, weight=grasp_on_cloth),)
+      voxel_config.shape, voxel_config.half_extent, weight=grasp_on_cloth,
+      radius=grasp_radius),)
 
 
 def _plan_figures(figure_dir, row, kind, exp, tasks, out, num):
