@@ -211,9 +211,8 @@ def check_grasp_weight(grasp_on_cloth: float, grasp_radius: float | None = None)
   radius (metres; None: the cost's default) is finite and >= 0."""
   if not (math.isfinite(grasp_on_cloth) and grasp_on_cloth >= 0):
     raise ValueError(f"grasp_on_cloth must be a finite weight >= 0, got {grasp_on_cloth!r}")
-  if grasp_radius is not None and not (math.isfinite(grasp_radius) and grasp_radius >= 0):
-    raise ValueError(f"grasp_radius must be a finite number of metres >= 0, got "
-                     f"{grasp_radius!r}")
+  if grasp_radius is not None:
+    costs_lib.check_radius(grasp_radius, "grasp_radius")
 
 
 def grasp_suffix(grasp_on_cloth: float, grasp_radius: float | None = None) -> str:

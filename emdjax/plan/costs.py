@@ -291,6 +291,12 @@ def grasp_on_cloth_cost(ctx: Context, data) -> jax.Array:
   return jnp.where(jnp.any(occupied), cost, 0.0)
 
 
+def check_radius(radius: float, name: str = "radius") -> None:
+  """Raises ValueError, naming ``name``, unless ``radius`` is a finite number >= 0."""
+  if not (np.isfinite(radius) and radius >= 0):
+    raise ValueError(f"{name} must be a finite number of metres >= 0, got {radius!r}")
+
+
 def grasp_on_cloth(shape: tuple[int, int, int], half_extent: float = 1.0,
                    weight=1.0, radius: float | None = None) -> Cost:
   """The term ``grasp_on_cloth_cost`` for the voxel viewport ``shape``/``half_extent``.
@@ -305,8 +311,7 @@ def grasp_on_cloth(shape: tuple[int, int, int], half_extent: float = 1.0,
     raise ValueError(f"shape must be (X, Y, Z), got {shape!r}")
   if radius is None:
     radius = half_extent / shape[0]
-  if not (np.isfinite(radius) and radius >= 0):
-    raise ValueError(f"radius must be a finite number >= 0, got {radius!r}")
+  check_radius(radius)
   cx, cy, _ = voxel_centres(tuple(shape), half_extent, 1.0)
   return Cost(grasp_on_cloth_cost, weight,
               (jnp.asarray(cx), jnp.asarray(cy), jnp.asarray(radius, jnp.float32),
