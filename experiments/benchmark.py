@@ -9,6 +9,11 @@ buffer overflows, peak memory), CPU here and MJX warp on the GPU:
 ``--steps=N`` runs a fixed lift-and-drag of exactly N physics steps per world (no
 settling); ``--steps=0`` runs random manipulations from the flat state (the dataset's
 first-step mix; each world runs its own length, a batch runs to its longest).
+Kernel launches per training step and planner iteration, read from the compiled
+programs (no timing; ``--target=h100`` compiles for an H100 without one, in the
+environment of ``scripts/setup_aot_env.sh``):
+  python experiments/benchmark.py --task=kernels --target=local --grid=21
+
 With ``--steps > 0`` there is no settling, so the ``diverged`` column (which includes
 "not at rest") counts every world; it is meaningful only with ``--steps=0``.
 """
@@ -503,6 +508,93 @@ def plan_task() -> list[dict]:
   return rows
 
 
+_TARGET = flags.DEFINE_enum("target", "local", ["local", "h100"], "kernels: compile for "
+                            "this machine's backend, or deviceless for an H100 (needs "
+                            "scripts/setup_aot_env.sh's environment)")
+
+
+def _top(counter: dict, k: int = 8) -> dict:
+  return dict(sorted(counter.items(), key=lambda kv: -kv[1])[:k])
+
+
+def kernels_task() -> list[dict]:
+  """Kernel launches per training step and per planner iteration, read from the
+  compiled programs (``emdjax.hlo``); no timing, so no device is needed with
+  ``--target=h100``. Loops of unknown trip count (the sampler's candidate search,
+  the planner's early-stopping search) count one iteration."""
+  import jax  # pylint: disable=g-import-not-at-top
+  import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
+  from emdjax import configs, hlo, rng  # pylint: disable=g-import-not-at-top
+  from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
+  from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
+  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
+  from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top
+  from emdjax.plan import planner  # pylint: disable=g-import-not-at-top
+  from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
+  try:
+    sharding = hlo.deviceless_gpu_sharding() if _TARGET.value == "h100" else None
+  except RuntimeError as err:  # no CUDA plugin here: a usage error that says so
+    raise ValueError(str(err)) from err
+  device = "H100 (deviceless compile)" if sharding else jax.devices()[0].device_kind
+  e = configs.experiment(_CONFIG.value)
+  rows = []
+
+  def row(program, counts, per, unit, **fields):
+    loop = counts.largest_loop()
+    r = {"task": "kernels", "program": program, "config": e.name, **fields,
+         f"launches_per_{unit}": per, "launches_outside_loops": counts.launches,
+         "top_scopes": _top(loop.body.by_scope if loop else counts.by_scope),
+         "by_opcode": (loop.body.by_opcode if loop else counts.by_opcode),
+         "target": _TARGET.value, "device": device}
+    rows.append(r)
+    print(json.dumps(r), flush=True)
+
+  for grid in map(int, _GRID.value):
+    vc = dataclasses.replace(e.voxel, subdivide=voxel.subdivision_for(
+        SimConfig(grid=grid).spacing, e.voxel))
+    split = hlo.specs(dataset.Split(
+        jax.ShapeDtypeStruct((2000, 4, grid * grid, 3), jnp.float32),
+        jax.ShapeDtypeStruct((2000, 3, 6), jnp.float32),
+        jax.ShapeDtypeStruct((2000, 3), jnp.int32)), sharding)
+    for k, impl, cd, ahead, merge, search in itertools.product(
+        map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, _COMPUTE_DTYPE.value,
+        map(int, _SAMPLE_AHEAD.value), [bool(int(m)) for m in _MERGE_PULLBACKS.value],
+        _CANDIDATE_SEARCH.value):
+      ac = data_config.AugmentConfig(batch_size=_BATCH.value, candidate_search=search)
+      mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
+      tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge)
+      sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
+      run = trainer.make_train_steps(mc, tc, sample_fn, k)
+      state = hlo.specs(jax.eval_shape(lambda mc=mc, tc=tc: trainer.init_state(mc, tc)),
+                        sharding)
+      counts = hlo.count(run.lower(state, split).compile().as_text())
+      row("train_steps", counts, counts.total() / k, "step", grid=grid, steps_per_call=k,
+          conv_impl=impl, compute_dtype=cd, sample_ahead=ahead, merge_pullbacks=merge,
+          candidate_search=search, batch_size=ac.batch_size)
+  params = hlo.specs(jax.eval_shape(lambda: emd.init(rng.stream(0, "init"), e.model)),
+                     sharding)
+  voxels = hlo.specs(jax.ShapeDtypeStruct(tuple(e.model.voxel_shape), jnp.float32),
+                     sharding)
+  key = hlo.specs(jax.eval_shape(lambda: jax.random.key(0)), sharding)
+  base = dataclasses.replace(e.plan, mode=_MODE.value or e.plan.mode)
+  budgets = _PLAN_BUDGETS.value or [plan_config.budget_name(base)]
+  checks = [int(c) for c in _CHECK_EVERY.value] or [base.check_every]
+  for n, budget, check, grad_mode, cd in itertools.product(
+      map(int, _PLAN_LENGTHS.value), budgets, checks, _GRAD_MODE.value, _COMPUTE_DTYPE.value):
+    pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode,
+                             check_every=check)
+    model = emd.make_model(dataclasses.replace(e.model, compute_dtype=cd))
+    fn = jax.jit(lambda p, s, g, kk, n=n, pc=pc, model=model:
+                 planner.plan(model, p, s, g, n, kk, pc).plan)
+    counts = hlo.count(fn.lower(params, voxels, voxels, key).compile().as_text())
+    loop = counts.largest_loop()
+    # One while iteration runs check_every search iterations (unrolled).
+    row("plan", counts, loop.per_iteration() / check, "iteration", n=n,
+        mode=pc.mode, budget=plan_config.budget_name(pc), check_every=check,
+        grad_mode=grad_mode, compute_dtype=cd)
+  return rows
+
+
 def _table(rows: list[dict]) -> str:
   cols = [c for c in rows[0] if not isinstance(rows[0][c], dict)] if rows else []
   lines = [" | ".join(cols), " | ".join("---" for _ in cols)]
@@ -513,7 +605,7 @@ def _table(rows: list[dict]) -> str:
 
 
 TASKS = {"sim": sim_task, "train": train_task, "train_parts": train_parts_task,
-         "plan": plan_task}
+         "plan": plan_task, "kernels": kernels_task}
 
 
 

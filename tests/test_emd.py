@@ -237,3 +237,37 @@ def test_make_model_equal_for_equal_configs():
   a, b = emd.make_model(ModelConfig()), emd.make_model(ModelConfig())
   assert a == b and hash(a) == hash(b)
   assert a != emd.make_model(ModelConfig(discretize=False))
+
+
+@pytest.mark.parametrize("name,dtype", [("C4", "float32"), ("C0", "float32"),
+                                        ("C1", "float32"), ("C4", "bfloat16")])
+def test_prepare_gives_the_same_manipulation_and_action_gradient(name, dtype):
+  base = configs.experiment(name).model
+  cfg = dataclasses.replace(TINY, action_every_layer=base.action_every_layer,
+                            residual=base.residual, compute_dtype=dtype)
+  params = _params(dataclasses.replace(cfg, compute_dtype="float32"))
+  prepared = emd.prepare(params, cfg)
+  # Encoder and decoder pass through; M's transitions are stacked, the contraction
+  # padded to a multiple of 16 with zero rows, in the compute dtype.
+  assert prepared["encoder"] is params["encoder"] and prepared["decoder"] is params["decoder"]
+  transitions = prepared["manipulator"]["prepared_transitions"]
+  assert len(transitions) == cfg.m_layers - 1
+  size = cfg.latent_size
+  for k, (kernel, bias) in enumerate(transitions):
+    rows = (size if k == 0 else 2 * size) + (6 if k == 0 or cfg.action_every_layer else 0)
+    assert kernel.shape[0] % 16 == 0 and rows <= kernel.shape[0] < rows + 16
+    assert kernel.dtype == jnp.dtype(dtype) and bias.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(kernel[rows:], np.float32), 0.0)
+  assert emd.prepare(prepared, cfg) is prepared  # already prepared: unchanged
+  latent = jax.random.uniform(jax.random.key(3), (size,), minval=-1, maxval=1)
+  action = jax.random.uniform(jax.random.key(4), (6,), minval=-1, maxval=1)
+  raw = dataclasses.replace(cfg, discretize=False)
+  for c in (cfg, raw):
+    np.testing.assert_allclose(emd.manipulate(prepared, latent, action, c),
+                               emd.manipulate(params, latent, action, c), atol=1e-6)
+  loss = lambda p, a: jnp.sum(jnp.sin(emd.manipulate(p, latent, a, raw)))
+  np.testing.assert_allclose(jax.grad(loss, 1)(prepared, action),
+                             jax.grad(loss, 1)(params, action), rtol=1e-5, atol=1e-6)
+  model = emd.make_model(cfg)
+  np.testing.assert_allclose(model.manipulate(model.prepare(params), latent, action),
+                             model.manipulate(params, latent, action), atol=1e-6)

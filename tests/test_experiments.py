@@ -286,6 +286,27 @@ def test_benchmark_train_task_times_each_sample_ahead_and_merge(tmp_path):
     np.testing.assert_allclose(r["paper_schedule_min"], 1_250_000 / r["steps_per_s"] / 60)
 
 
+def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path):
+  out = tmp_path / "kernels.json"
+  _run("benchmark.py", "--task=kernels", "--target=local", "--grid=5", "--steps_per_call=2",
+       "--conv_impl=gemm", "--sample_ahead=0", "--plan_lengths=1", "--grad_mode=reverse",
+       "--plan_check_every=1,3", f"--out={out}")
+  rows = json.load(open(out))["rows"]
+  assert [(r["program"], r.get("check_every")) for r in rows] == [
+      ("train_steps", None), ("plan", 1), ("plan", 3)]
+  train, plan1, plan3 = rows
+  assert train["launches_per_step"] > 10 and train["steps_per_call"] == 2
+  assert sum(train["by_opcode"].values()) > 0 and train["top_scopes"]
+  # check_every = 3 unrolls three iterations per loop trip: per iteration it launches
+  # no more than one iteration per trip does (the stop test is shared).
+  assert 0 < plan3["launches_per_iteration"] <= plan1["launches_per_iteration"]
+  assert plan1["n"] == 1 and plan1["target"] == "local"
+  # Without JAX's CUDA plugin a deviceless H100 compile is a usage error that says so.
+  bad = _run("benchmark.py", "--task=kernels", "--target=h100", "--grid=5",
+             "--steps_per_call=2", check=False)
+  assert bad.returncode != 0 and "CUDA plugin" in bad.stderr
+
+
 def test_solver_fidelity_writes_its_table_and_refuses_to_overwrite(tiny_data, tmp_path):
   out = tmp_path / "fid"
   _run("solver_fidelity.py", f"--data={tiny_data}", "--num=4", "--budgets=20:10,4:2",

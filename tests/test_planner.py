@@ -395,6 +395,25 @@ def test_forward_grad_mode_through_the_real_model():
   assert float(jnp.abs(g_rev).max()) > 0
 
 
+def test_real_model_plans_alike_with_and_without_prepared_params():
+  # The real model's planner stacks M's kernels once (Model.prepare) before the
+  # search; a Model without prepare plans on the raw parameters. Same search.
+  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
+  cfg = ModelConfig(features=(2, 2, 4, 4, 4, 8), m_layers=3)
+  model = emd.make_model(cfg)
+  params = emd.init(jax.random.key(0), cfg)
+  rng = np.random.default_rng(1)
+  start = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  goal = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  pc = PlanConfig(max_iterations=12, patience=12, num_instances=3)
+  fast = planner.plan(model, params, start, goal, 2, jax.random.key(2), pc)
+  raw = planner.plan(model._replace(prepare=None), params, start, goal, 2,
+                     jax.random.key(2), pc)
+  assert int(fast.iterations) == int(raw.iterations) == 12
+  np.testing.assert_allclose(fast.losses, raw.losses, rtol=1e-5)
+  np.testing.assert_allclose(fast.instance_plans, raw.instance_plans, atol=1e-5)
+
+
 class TestBadInput:
 
   start, goal = _task(0, _true_actions(0, 1))

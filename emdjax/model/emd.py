@@ -89,6 +89,34 @@ class _DenseParams(nn.Module):
     return kernel, bias
 
 
+def _has_action(config: ModelConfig, k: int) -> bool:
+  """Whether M's transition ``k`` reads the action (C0: only the first)."""
+  return k == 0 or config.action_every_layer
+
+
+def _m_transitions(transitions, latent: jax.Array, action: jax.Array,
+                   config: ModelConfig) -> jax.Array:
+  """M's layers from their stacked ``(kernel, bias)`` pairs: transition ``k``'s kernel
+  holds the state rows (``[blue | green]``), then the action rows where it reads the
+  action, then zero rows up to its length (``prepare``'s alignment padding), and the
+  input is stacked the same way, so each transition is one matmul."""
+  size = config.latent_size
+  blue, green = latent, None
+  for k, (kernel, bias) in enumerate(transitions):
+    parts = [blue] if green is None else [blue, green]
+    if _has_action(config, k):
+      parts.append(action.astype(blue.dtype))
+    width = sum(p.shape[-1] for p in parts)
+    if kernel.shape[0] > width:  # prepared: zero rows pad the contraction
+      parts.append(jnp.zeros(blue.shape[:-1] + (kernel.shape[0] - width,), blue.dtype))
+    inputs = jnp.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
+    (inputs, kernel), acc = layers.cast_inputs(config.compute_dtype, inputs, kernel)
+    a = jnp.tanh(jnp.matmul(inputs, kernel, preferred_element_type=acc) + bias)
+    blue = blue + a[..., :size] if config.residual else a[..., :size]
+    green = a[..., size:]
+  return blue
+
+
 class Manipulator(nn.Module):
   """M: ``[N, latent]``, ``[N, action]`` -> ``[N, latent]`` (before discretization).
 
@@ -98,7 +126,7 @@ class Manipulator(nn.Module):
   instead of two (and one instead of two in the backward pass), which is what bounds
   the planner's latency (BUILD_NOTES.md, Appendix D). The matmul's operands are in
   ``config.compute_dtype`` (``layers.cast_inputs``); its output and M's state are
-  float32 either way.
+  float32 either way. ``prepare`` stacks the kernels once for many calls.
   """
 
   config: ModelConfig
@@ -108,21 +136,17 @@ class Manipulator(nn.Module):
     cfg = self.config
     size = cfg.latent_size
     num = cfg.m_layers - 1
-    blue, green = latent, None
+    transitions = []
     for k in range(num):
       width = size if k == num - 1 else 2 * size
-      inputs = blue if green is None else jnp.concatenate([blue, green], axis=-1)
-      kernel, bias = _DenseParams(width, cfg.m_init, name=f"state_{k}")(inputs.shape[-1])
-      if k == 0 or cfg.action_every_layer:
+      kernel, bias = _DenseParams(width, cfg.m_init, name=f"state_{k}")(
+          size if k == 0 else 2 * size)
+      if _has_action(cfg, k):
         k_act, _ = _DenseParams(width, cfg.action_init, use_bias=False,
                                 name=f"action_{k}")(action.shape[-1])
-        inputs = jnp.concatenate([inputs, action.astype(inputs.dtype)], axis=-1)
         kernel = jnp.concatenate([kernel, k_act], axis=0)
-      (inputs, kernel), acc = layers.cast_inputs(cfg.compute_dtype, inputs, kernel)
-      a = jnp.tanh(jnp.matmul(inputs, kernel, preferred_element_type=acc) + bias)
-      blue = blue + a[..., :size] if cfg.residual else a[..., :size]
-      green = a[..., size:]
-    return blue
+      transitions.append((kernel, bias))
+    return _m_transitions(transitions, latent, action, cfg)
 
 
 class Model(NamedTuple):
@@ -131,6 +155,9 @@ class Model(NamedTuple):
   encode: Callable  # (params, voxels [X, Y, Z]) -> latent [L]
   manipulate: Callable  # (params, latent [L], action [A]) -> latent [L]
   decode: Callable  # (params, latent [L]) -> voxels [X, Y, Z]
+  # Optional (params) -> params giving the same functions, computed once before many
+  # calls (e.g. outside the planner's loop); None: use params as they are.
+  prepare: Callable | None = None
 
 
 def _check_shape(name: str, x: jax.typing.ArrayLike, shape: tuple[int, ...]) -> jax.Array:
@@ -220,9 +247,59 @@ def manipulate(params: Params, latent: jax.typing.ArrayLike, action: jax.typing.
   """
   latent = _check_shape("latent", latent, (config.latent_size,))
   action = _check_shape("action", action, (config.action_size,))
-  out = Manipulator(config).apply({"params": params["manipulator"]}, latent[None],
-                                  action[None])[0]
+  m = params["manipulator"]
+  if _PREPARED in m:
+    out = _m_transitions(m[_PREPARED], latent, action, config)
+  else:
+    out = Manipulator(config).apply({"params": m}, latent[None], action[None])[0]
   return layers.discretize(out, config.resolution) if config.discretize else out
+
+
+_PREPARED = "prepared_transitions"
+# Contraction lengths are padded to a multiple of this, as XLA's GPU GEMMs pad an
+# unaligned one (518 -> 528, 1030 -> 1056) themselves.
+_K_ALIGN = 16
+
+
+def prepare(params: Params, config: ModelConfig) -> Params:
+  """``params`` with M's kernels stacked once: ``manipulate`` then computes the same
+  function (up to float summation order) without re-stacking them per call.
+
+  M's transition ``k`` multiplies ``[blue | green | action]`` by ``[state_k; action_k]``
+  (one GEMM). Built inside ``manipulate``, that stacking is repeated by every call,
+  and XLA does not hoist it out of a loop: compiled for an H100, the planner's
+  3-step search made two copies of all nine stacked kernels of C4's M in every
+  iteration (a padded one for the forward GEMMs, a concatenated one for the
+  backward): 18 of its 131 kernel launches and ~135 MB of copying per iteration.
+  With the kernels prepared before the loop it launches 121 and copies none of them
+  (``experiments/benchmark.py --task=kernels``; BUILD_NOTES.md, session 25). The
+  stacked kernels' contraction is zero-padded to a multiple of 16 (as XLA's GPU GEMMs
+  pad it anyway) and cast to ``config.compute_dtype``. Encoder and decoder
+  parameters are passed through. Not for training: gradients would reach the
+  stacked copy, not ``state_k``/``action_k``.
+
+  Args:
+    params: model parameters (``init``).
+    config: the model configuration.
+
+  Returns:
+    params with ``params["manipulator"]`` replaced by the stacked transitions.
+  """
+  m = params["manipulator"]
+  if _PREPARED in m:
+    return params
+  dtype = jnp.float32 if config.compute_dtype == "float32" else config.compute_dtype
+  transitions = []
+  for k in range(config.m_layers - 1):
+    kernel, bias = m[f"state_{k}"]["kernel"], m[f"state_{k}"]["bias"]
+    if _has_action(config, k):
+      kernel = jnp.concatenate([kernel, m[f"action_{k}"]["kernel"]], axis=0)
+    pad = -kernel.shape[0] % _K_ALIGN
+    kernel = jnp.pad(kernel, ((0, pad), (0, 0)))
+    if config.compute_dtype != "float32":
+      kernel = kernel.astype(dtype)
+    transitions.append((kernel, bias))
+  return {**params, "manipulator": {_PREPARED: tuple(transitions)}}
 
 
 def decode(params: Params, latent: jax.typing.ArrayLike, config: ModelConfig) -> jax.Array:
@@ -302,7 +379,7 @@ class _Bound:
 def make_model(config: ModelConfig) -> Model:
   """The ``Model`` of ``config``: ``encode``, ``manipulate``, ``decode`` bound to it."""
   return Model(encode=_Bound(encode, config), manipulate=_Bound(manipulate, config),
-               decode=_Bound(decode, config))
+               decode=_Bound(decode, config), prepare=_Bound(prepare, config))
 
 
 def param_count(params: Params) -> int:

@@ -289,7 +289,15 @@ def _search(model, params, task, cost_args, init_plans, lengths, hyper, static):
   return out.best_plans, out.best_loss, out.losses, out.it
 
 
+def _prepared(model, params):
+  """``model.prepare(params)`` where the model has one (``emd.prepare``: M's kernels
+  stacked once, outside the search loop, instead of in every iteration)."""
+  prepare = getattr(model, "prepare", None)
+  return params if prepare is None else prepare(params)
+
+
 def _plan_impl(model, params, start, goal, key, init_plans, hyper, cost_args, n, num, static):
+  params = _prepared(model, params)
   task = _task(model, params, start, goal)
   if init_plans is None:
     init_plans = _draw_plans(key, n, num, hyper)
@@ -318,6 +326,7 @@ def _plan_batch_jit(model, params, starts, goals, keys, hyper, cost_args, n, num
 
 @functools.partial(jax.jit, static_argnames=("model", "max_n", "num", "static"))
 def _plan_auto_jit(model, params, start, goal, key, hyper, cost_args, max_n, num, static):
+  params = _prepared(model, params)
   task = _task(model, params, start, goal)
   keys = jax.random.split(key, max_n)
   init = jax.vmap(lambda k: _draw_plans(k, max_n, num, hyper))(keys)  # [max_n, I, max_n, 6]
