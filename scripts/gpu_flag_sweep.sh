@@ -42,6 +42,12 @@ TRAIN_RUN_S=${TRAIN_RUN_S:-$((5 * PER_RUN_S))}
 # 6 PER_RUN_S).
 PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --compute_dtype=float32,bfloat16 --plan_budgets=10x100,40x30,10x40 --plan_check_every=1,10"}
 PLAN_RUN_S=${PLAN_RUN_S:-$((6 * PER_RUN_S))}
+# The device's own compiled programs, counted (emdjax/hlo.py; no timing): launches per
+# training step and per planner iteration, to set against the deviceless H100 counts
+# of BUILD_NOTES.md session 25 (compiled without the device's autotuning). Runs once,
+# with XLA's default flags, after the timed tasks; KERNELS_TASK="" skips it.
+KERNELS_TASK=${KERNELS_TASK-"--task=kernels --target=local --grid=21 --steps_per_call=200 --conv_impl=gemm --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1 --plan_lengths=3 --grad_mode=reverse,forward --plan_check_every=1"}
+KERNELS_RUN_S=${KERNELS_RUN_S:-$((2 * PER_RUN_S))}
 out=${DEST:+$DEST/flag_sweep.jsonl}
 IFS='|' read -r -a sets <<< "$FLAG_SETS"
 for f in "${sets[@]}"; do
@@ -56,3 +62,7 @@ for line in sys.stdin:
 ' "$f" | tee -a "${out:-/dev/null}"
   done
 done
+if [ -n "$KERNELS_TASK" ]; then
+  timeout "$KERNELS_RUN_S" python3 experiments/benchmark.py $KERNELS_TASK 2>/dev/null |
+    grep '^{' | tee -a "${out:-/dev/null}"
+fi

@@ -248,14 +248,14 @@ def test_prepare_gives_the_same_manipulation_and_action_gradient(name, dtype):
   params = _params(dataclasses.replace(cfg, compute_dtype="float32"))
   prepared = emd.prepare(params, cfg)
   # Encoder and decoder pass through; M's transitions are stacked, the contraction
-  # padded to a multiple of 16 with zero rows, in the compute dtype.
+  # padded to a multiple of 32 with zero rows, in the compute dtype.
   assert prepared["encoder"] is params["encoder"] and prepared["decoder"] is params["decoder"]
   transitions = prepared["manipulator"]["prepared_transitions"]
   assert len(transitions) == cfg.m_layers - 1
   size = cfg.latent_size
   for k, (kernel, bias) in enumerate(transitions):
     rows = (size if k == 0 else 2 * size) + (6 if k == 0 or cfg.action_every_layer else 0)
-    assert kernel.shape[0] % 16 == 0 and rows <= kernel.shape[0] < rows + 16
+    assert kernel.shape[0] % 32 == 0 and rows <= kernel.shape[0] < rows + 32
     assert kernel.dtype == jnp.dtype(dtype) and bias.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(kernel[rows:], np.float32), 0.0)
   assert emd.prepare(prepared, cfg) is prepared  # already prepared: unchanged

@@ -249,16 +249,18 @@ def manipulate(params: Params, latent: jax.typing.ArrayLike, action: jax.typing.
   action = _check_shape("action", action, (config.action_size,))
   m = params["manipulator"]
   if _PREPARED in m:
-    out = _m_transitions(m[_PREPARED], latent, action, config)
+    with jax.named_scope("Manipulator"):  # as Flax names the module's ops
+      out = _m_transitions(m[_PREPARED], latent, action, config)
   else:
     out = Manipulator(config).apply({"params": m}, latent[None], action[None])[0]
   return layers.discretize(out, config.resolution) if config.discretize else out
 
 
 _PREPARED = "prepared_transitions"
-# Contraction lengths are padded to a multiple of this, as XLA's GPU GEMMs pad an
-# unaligned one (518 -> 528, 1030 -> 1056) themselves.
-_K_ALIGN = 16
+# Contraction lengths are padded to a multiple of this. XLA's H100 GEMMs pad an
+# unaligned contraction themselves (1030 -> 1056), inside a loop every iteration;
+# with 16 (1030 -> 1040) they still padded 1040 to 1056 there.
+_K_ALIGN = 32
 
 
 def prepare(params: Params, config: ModelConfig) -> Params:
@@ -271,9 +273,9 @@ def prepare(params: Params, config: ModelConfig) -> Params:
   3-step search made two copies of all nine stacked kernels of C4's M in every
   iteration (a padded one for the forward GEMMs, a concatenated one for the
   backward): 18 of its 131 kernel launches and ~135 MB of copying per iteration.
-  With the kernels prepared before the loop it launches 121 and copies none of them
+  With the kernels prepared before the loop it launches 122 and copies none of them
   (``experiments/benchmark.py --task=kernels``; BUILD_NOTES.md, session 25). The
-  stacked kernels' contraction is zero-padded to a multiple of 16 (as XLA's GPU GEMMs
+  stacked kernels' contraction is zero-padded to a multiple of 32 (as XLA's GPU GEMMs
   pad it anyway) and cast to ``config.compute_dtype``. Encoder and decoder
   parameters are passed through. Not for training: gradients would reach the
   stacked copy, not ``state_k``/``action_k``.
