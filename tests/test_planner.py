@@ -369,16 +369,19 @@ def test_forward_grad_mode_in_plan_batch_and_plan_auto():
   np.testing.assert_allclose(f.length_losses, r.length_losses, rtol=1e-3, atol=1e-9)
 
 
-def test_forward_grad_mode_through_the_real_model():
-  # A small real E M D (discretization on): the action gradient of the latent loss by
-  # forward mode equals reverse mode.
+def _real_model_task(seed):
+  """A small real E M D (discretization on), its parameters, random start and goal."""
   from emdjax.model import emd  # pylint: disable=g-import-not-at-top
   cfg = ModelConfig(features=(2, 2, 4, 4, 4, 8), m_layers=3)
-  model = emd.make_model(cfg)
-  params = emd.init(jax.random.key(0), cfg)
-  rng = np.random.default_rng(0)
-  vox = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  rng = np.random.default_rng(seed)
+  start = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
   goal = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  return emd.make_model(cfg), emd.init(jax.random.key(0), cfg), start, goal
+
+
+def test_forward_grad_mode_through_the_real_model():
+  # The action gradient of the latent loss by forward mode equals reverse mode.
+  model, params, vox, goal = _real_model_task(0)
   c0, cg = model.encode(params, vox), model.encode(params, goal)
   actions = planner.initial_plans(jax.random.key(1), 2, CFG)[0]
 
@@ -398,13 +401,7 @@ def test_forward_grad_mode_through_the_real_model():
 def test_real_model_plans_alike_with_and_without_prepared_params():
   # The real model's planner stacks M's kernels once (Model.prepare) before the
   # search; a Model without prepare plans on the raw parameters. Same search.
-  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
-  cfg = ModelConfig(features=(2, 2, 4, 4, 4, 8), m_layers=3)
-  model = emd.make_model(cfg)
-  params = emd.init(jax.random.key(0), cfg)
-  rng = np.random.default_rng(1)
-  start = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
-  goal = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  model, params, start, goal = _real_model_task(1)
   pc = PlanConfig(max_iterations=12, patience=12, num_instances=3)
   fast = planner.plan(model, params, start, goal, 2, jax.random.key(2), pc)
   raw = planner.plan(model._replace(prepare=None), params, start, goal, 2,
