@@ -560,6 +560,9 @@ def kernels_task() -> list[dict]:
         map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, _COMPUTE_DTYPE.value,
         map(int, _SAMPLE_AHEAD.value), [bool(int(m)) for m in _MERGE_PULLBACKS.value],
         _CANDIDATE_SEARCH.value):
+      if search == "auto":  # as the target's backend resolves it, not this machine's
+        search = data_config.AUTO_CANDIDATE_SEARCH.get(
+            "cuda" if sharding else jax.default_backend(), "all")
       ac = data_config.AugmentConfig(batch_size=_BATCH.value, candidate_search=search)
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge)

@@ -296,6 +296,7 @@ def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path)
       ("train_steps", None), ("plan", 1), ("plan", 3)]
   train, plan1, plan3 = rows
   assert train["launches_per_step"] > 10 and train["steps_per_call"] == 2
+  assert train["candidate_search"] == "loop"  # "auto", as this CPU backend resolves it
   assert sum(train["by_opcode"].values()) > 0 and train["top_scopes"]
   # check_every = 3 unrolls three iterations per loop trip: per iteration it launches
   # no more than one iteration per trip does (the stop test is shared).

@@ -107,9 +107,11 @@ def _m_transitions(transitions, latent: jax.Array, action: jax.Array,
     if _has_action(config, k):
       parts.append(action.astype(blue.dtype))
     width = sum(p.shape[-1] for p in parts)
-    if kernel.shape[0] > width:  # prepared: zero rows pad the contraction
-      parts.append(jnp.zeros(blue.shape[:-1] + (kernel.shape[0] - width,), blue.dtype))
     inputs = jnp.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
+    if kernel.shape[0] > width:  # prepared: zero rows pad the contraction
+      # A pad, not a concatenation with zeros: XLA fuses it with the next GEMM's
+      # operand as it fuses its own padding (9 launches fewer per 3-step iteration).
+      inputs = jnp.pad(inputs, [(0, 0)] * (inputs.ndim - 1) + [(0, kernel.shape[0] - width)])
     (inputs, kernel), acc = layers.cast_inputs(config.compute_dtype, inputs, kernel)
     a = jnp.tanh(jnp.matmul(inputs, kernel, preferred_element_type=acc) + bias)
     blue = blue + a[..., :size] if config.residual else a[..., :size]
@@ -272,8 +274,8 @@ def prepare(params: Params, config: ModelConfig) -> Params:
   and XLA does not hoist it out of a loop: compiled for an H100, the planner's
   3-step search made two copies of all nine stacked kernels of C4's M in every
   iteration (a padded one for the forward GEMMs, a concatenated one for the
-  backward): 18 of its 131 kernel launches and ~135 MB of copying per iteration.
-  With the kernels prepared before the loop it launches 122 and copies none of them
+  backward): 18 of its 132 kernel launches and ~135 MB of copying per iteration.
+  With the kernels prepared before the loop it launches 114 and copies none of them
   (``experiments/benchmark.py --task=kernels``; BUILD_NOTES.md, session 25). The
   stacked kernels' contraction is zero-padded to a multiple of 32 (as XLA's GPU GEMMs
   pad it anyway) and cast to ``config.compute_dtype``. Encoder and decoder
