@@ -599,7 +599,9 @@ def kernels_task() -> list[dict]:
 
 
 def _table(rows: list[dict]) -> str:
-  cols = [c for c in rows[0] if not isinstance(rows[0][c], dict)] if rows else []
+  cols = []  # every row's scalar columns, in order of first appearance (tasks mix)
+  for r in rows:
+    cols += [c for c in r if c not in cols and not isinstance(r[c], dict)]
   lines = [" | ".join(cols), " | ".join("---" for _ in cols)]
   for r in rows:
     lines.append(" | ".join(f"{r.get(c):.4g}" if isinstance(r.get(c), float) else str(r.get(c))
