@@ -444,6 +444,27 @@ def train_parts_task() -> list[dict]:
   return rows
 
 
+_PREPARE = flags.DEFINE_list("prepare", ["1"], "plan/kernels: 1 = the planner stacks M's "
+                             "kernels once before its loop (emd.prepare, since session "
+                             "25), 0 = in every iteration, as before")
+
+
+def _plan_combinations(model_config, base):
+  """``(n, plan config, model, compute dtype, prepare)`` for every combination of the
+  plan flags (lengths, budgets, check_every, gradient modes, dtypes, prepare)."""
+  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
+  from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top
+  budgets = _PLAN_BUDGETS.value or [plan_config.budget_name(base)]
+  checks = [int(c) for c in _CHECK_EVERY.value] or [base.check_every]
+  for n, budget, check, grad_mode, cd, prep in itertools.product(
+      map(int, _PLAN_LENGTHS.value), budgets, checks, _GRAD_MODE.value, _COMPUTE_DTYPE.value,
+      [bool(int(p)) for p in _PREPARE.value]):
+    pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode,
+                             check_every=check)
+    model = emd.make_model(dataclasses.replace(model_config, compute_dtype=cd))
+    yield n, pc, (model if prep else model._replace(prepare=None)), cd, prep
+
+
 def plan_task() -> list[dict]:
   """Plan latency per length (one task) and plan_batch throughput, with FLOP counts."""
   import jax  # pylint: disable=g-import-not-at-top
@@ -465,18 +486,13 @@ def plan_task() -> list[dict]:
   key = rng.stream(_SEED.value, "plan")
   rows = []
   base = pc
-  budgets = _PLAN_BUDGETS.value or [plan_config.budget_name(base)]
-  checks = [int(c) for c in _CHECK_EVERY.value] or [base.check_every]
   # One task (and one batch of tasks per size) for every combination, so that the
   # iteration counts and early stops of different budgets and flags compare.
   start, goal = jax.device_put(vox()), jax.device_put(vox())
   batches = {b: (jax.device_put(vox(b)), jax.device_put(vox(b)))
              for b in map(int, _PLAN_BATCH.value)}
-  for n, budget, check, grad_mode, cd in itertools.product(
-      map(int, _PLAN_LENGTHS.value), budgets, checks, _GRAD_MODE.value, _COMPUTE_DTYPE.value):
-    pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode,
-                             check_every=check)
-    model = emd.make_model(dataclasses.replace(e.model, compute_dtype=cd))
+  for n, pc, model, cd, prep in _plan_combinations(e.model, base):
+    grad_mode, check = pc.grad_mode, pc.check_every
     flops = planner.plan_flops(e.model, n, pc)
     first, times = _timed(lambda r: planner.plan(model, params, start, goal, n,
                                                  jax.random.fold_in(key, r), pc).plan,
@@ -485,7 +501,7 @@ def plan_task() -> list[dict]:
     lat = float(np.median(times))
     rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "grad_mode": grad_mode,
                  "budget": plan_config.budget_name(pc), "check_every": check,
-                 "compute_dtype": cd, "n": n, "tasks": 1,
+                 "compute_dtype": cd, "prepare": prep, "n": n, "tasks": 1,
                  "first_call_s": first, "latency_ms": 1e3 * lat,
                  "latency_std_ms": 1e3 * float(np.std(times)), "iterations": iters,
                  "gflop_per_plan_max": flops.max_total / 1e9,
@@ -499,7 +515,7 @@ def plan_task() -> list[dict]:
       wall = float(np.median(times))
       rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode,
                    "grad_mode": grad_mode, "budget": plan_config.budget_name(pc),
-                   "check_every": check, "compute_dtype": cd, "n": n,
+                   "check_every": check, "compute_dtype": cd, "prepare": prep, "n": n,
                    "tasks": b, "first_call_s": first, "plans_per_s": b / wall,
                    "gflop_per_plan_max": flops.max_total / 1e9,
                    "achieved_tflops": b * flops.max_total / wall / 1e12,
@@ -580,13 +596,8 @@ def kernels_task() -> list[dict]:
                      sharding)
   key = hlo.specs(jax.eval_shape(lambda: jax.random.key(0)), sharding)
   base = dataclasses.replace(e.plan, mode=_MODE.value or e.plan.mode)
-  budgets = _PLAN_BUDGETS.value or [plan_config.budget_name(base)]
-  checks = [int(c) for c in _CHECK_EVERY.value] or [base.check_every]
-  for n, budget, check, grad_mode, cd in itertools.product(
-      map(int, _PLAN_LENGTHS.value), budgets, checks, _GRAD_MODE.value, _COMPUTE_DTYPE.value):
-    pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode,
-                             check_every=check)
-    model = emd.make_model(dataclasses.replace(e.model, compute_dtype=cd))
+  for n, pc, model, cd, prep in _plan_combinations(e.model, base):
+    check = pc.check_every
     fn = jax.jit(lambda p, s, g, kk, n=n, pc=pc, model=model:
                  planner.plan(model, p, s, g, n, kk, pc).plan)
     counts = hlo.count(fn.lower(params, voxels, voxels, key).compile().as_text())
@@ -594,7 +605,7 @@ def kernels_task() -> list[dict]:
     # One while iteration runs check_every search iterations (unrolled).
     row("plan", counts, loop.per_iteration() / check, "iteration", n=n,
         mode=pc.mode, budget=plan_config.budget_name(pc), check_every=check,
-        grad_mode=grad_mode, compute_dtype=cd)
+        grad_mode=pc.grad_mode, compute_dtype=cd, prepare=prep)
   return rows
 
 

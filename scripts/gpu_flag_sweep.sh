@@ -36,11 +36,14 @@ TRAIN_RUN_S=${TRAIN_RUN_S:-$((5 * PER_RUN_S))}
 # experiments/search_budget.py measures what a budget costs in plan quality. Each at
 # check_every 1 (the default) and 10 (one device->host stop test per 10 iterations:
 # session 1 measured 1,061 batched 3-step plans/s with 10, sessions 4 and 13 781-786
-# with 1, on different code), in float32 and bfloat16 (1.2x faster plans on an H200,
-# session 6). Reverse mode only (forward mode gained 1.05-1.14x at n = 3, sessions
+# with 1, on different code), in float32 (bfloat16 made plans 1.2x faster on an H200,
+# session 6: add it with --compute_dtype=float32,bfloat16). Reverse mode only (forward mode gained 1.05-1.14x at n = 3, sessions
 # 5-6). Each combination compiles a plan and a plan_batch: PLAN_RUN_S (default
 # 6 PER_RUN_S).
-PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --compute_dtype=float32,bfloat16 --plan_budgets=10x100,40x30,10x40 --plan_check_every=1,10"}
+# Session 25: M's kernels stacked once before the search loop (emd.prepare; 114
+# instead of 132 launches per 3-step iteration by the deviceless H100 count) against
+# the code before it (--prepare=0), in one process on one device.
+PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --compute_dtype=float32 --plan_budgets=10x100,40x30,10x40 --plan_check_every=1,10 --prepare=1,0"}
 PLAN_RUN_S=${PLAN_RUN_S:-$((6 * PER_RUN_S))}
 # The device's own compiled programs, counted (emdjax/hlo.py; no timing): launches per
 # training step and per planner iteration, to set against the deviceless H100 counts

@@ -290,11 +290,12 @@ def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path)
   out = tmp_path / "kernels.json"
   _run("benchmark.py", "--task=kernels", "--target=local", "--grid=5", "--steps_per_call=2",
        "--conv_impl=gemm", "--sample_ahead=0", "--plan_lengths=1", "--grad_mode=reverse",
-       "--plan_check_every=1,3", f"--out={out}")
+       "--plan_check_every=1,3", "--prepare=1,0", f"--out={out}")
   rows = json.load(open(out))["rows"]
-  assert [(r["program"], r.get("check_every")) for r in rows] == [
-      ("train_steps", None), ("plan", 1), ("plan", 3)]
-  train, plan1, plan3 = rows
+  assert [(r["program"], r.get("check_every"), r.get("prepare")) for r in rows] == [
+      ("train_steps", None, None), ("plan", 1, True), ("plan", 1, False), ("plan", 3, True),
+      ("plan", 3, False)]
+  train, plan1, _, plan3, _ = rows
   assert train["launches_per_step"] > 10 and train["steps_per_call"] == 2
   assert train["candidate_search"] == "loop"  # "auto", as this CPU backend resolves it
   assert sum(train["by_opcode"].values()) > 0 and train["top_scopes"]
