@@ -139,7 +139,7 @@ def _called(line: str, attribute: str) -> list[str]:
   return [m.group(1)] if m else []
 
 
-def _count(computations, name: str, depth: int) -> Counts:
+def _count(computations, name: str) -> Counts:
   if name not in computations:
     raise ValueError(f"the HLO text calls computation {name!r}, which it does not define")
   by_opcode: collections.Counter = collections.Counter()
@@ -157,14 +157,14 @@ def _count(computations, name: str, depth: int) -> Counts:
     if opcode == "while":
       trip = _TRIP.search(line)
       loops.append(Loop(int(trip.group(1)) if trip else None,
-                        _count(computations, _called(line, "body")[0], depth + 1),
-                        _count(computations, _called(line, "condition")[0], depth + 1)))
+                        _count(computations, _called(line, "body")[0]),
+                        _count(computations, _called(line, "condition")[0])))
     elif opcode == "call":
-      absorb(_count(computations, _called(line, "to_apply")[0], depth + 1))
+      absorb(_count(computations, _called(line, "to_apply")[0]))
     elif opcode == "conditional":
       branches = (_called(line, "branch_computations")
                   or _called(line, "true_computation") + _called(line, "false_computation"))
-      counted = [_count(computations, b, depth + 1) for b in branches]
+      counted = [_count(computations, b) for b in branches]
       if counted:
         absorb(max(counted, key=lambda c: c.total()))
       by_opcode["conditional"] += 1  # the branch index is read back: one more step
@@ -180,7 +180,7 @@ def _count(computations, name: str, depth: int) -> Counts:
 def count(text: str) -> Counts:
   """The launch counts of the compiled program ``text`` (see the module docstring)."""
   computations, entry = parse(text)
-  return _count(computations, entry, 0)
+  return _count(computations, entry)
 
 
 # H100 80GB HBM3 (SXM) as XLA's GPU compiler describes a device (its

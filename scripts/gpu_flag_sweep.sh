@@ -37,8 +37,8 @@ TRAIN_RUN_S=${TRAIN_RUN_S:-$((5 * PER_RUN_S))}
 # check_every 1 (the default) and 10 (one device->host stop test per 10 iterations:
 # session 1 measured 1,061 batched 3-step plans/s with 10, sessions 4 and 13 781-786
 # with 1, on different code), in float32 (bfloat16 made plans 1.2x faster on an H200,
-# session 6: add it with --compute_dtype=float32,bfloat16). Reverse mode only (forward mode gained 1.05-1.14x at n = 3, sessions
-# 5-6). Each combination compiles a plan and a plan_batch: PLAN_RUN_S (default
+# session 6: add it with --compute_dtype=float32,bfloat16). Reverse mode only
+# (forward mode gained 1.05-1.14x at n = 3, sessions 5-6). Each combination compiles a plan and a plan_batch: PLAN_RUN_S (default
 # 6 PER_RUN_S).
 # Session 25: M's kernels stacked once before the search loop (emd.prepare; 114
 # instead of 132 launches per 3-step iteration by the deviceless H100 count) against

@@ -292,7 +292,6 @@ def prepare(params: Params, config: ModelConfig) -> Params:
   m = params["manipulator"]
   if _PREPARED in m:
     return params
-  dtype = jnp.float32 if config.compute_dtype == "float32" else config.compute_dtype
   transitions = []
   for k in range(config.m_layers - 1):
     kernel, bias = m[f"state_{k}"]["kernel"], m[f"state_{k}"]["bias"]
@@ -300,8 +299,7 @@ def prepare(params: Params, config: ModelConfig) -> Params:
       kernel = jnp.concatenate([kernel, m[f"action_{k}"]["kernel"]], axis=0)
     pad = -kernel.shape[0] % _K_ALIGN
     kernel = jnp.pad(kernel, ((0, pad), (0, 0)))
-    if config.compute_dtype != "float32":
-      kernel = kernel.astype(dtype)
+    (kernel,), _ = layers.cast_inputs(config.compute_dtype, kernel)
     transitions.append((kernel, bias))
   return {**params, "manipulator": {_PREPARED: tuple(transitions)}}
 
