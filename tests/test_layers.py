@@ -193,6 +193,31 @@ def test_gemm_conv_gradients_equal_xla():
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
+def _phase_weight_einsum(kernel, factors):
+  """The GEMM weight of up_conv_gemm as the einsum with the 0/1 tables (its build
+  before session 26)."""
+  (_, tx), (_, ty), (_, tz) = (layers._axis_table(f) for f in factors)
+  w = jnp.einsum("api,bqj,crk,ijkCF->cbaCpqrF", tx, ty, tz, kernel)
+  return w.reshape(-1, int(np.prod(factors)) * kernel.shape[-1])
+
+
+@pytest.mark.parametrize("factors", [(2, 2, 2), (2, 2, 1), (1, 1, 1), (1, 2, 2)])
+def test_phase_weight_equals_table_einsum_with_both_derivatives(factors):
+  kernel = jax.random.normal(jax.random.key(3), (3, 3, 3, 4, 5))
+  got = layers.phase_weight(kernel, factors)
+  want = _phase_weight_einsum(kernel, factors)
+  np.testing.assert_array_equal(got, want)
+  # Each tap sits in exactly one block: 27 C_in x F non-zero blocks of the weight.
+  assert int(jnp.count_nonzero(got)) == kernel.size
+  probe = jax.random.normal(jax.random.key(4), got.shape)
+  grad = lambda f: jax.grad(lambda k: jnp.sum(jnp.sin(f(k, factors)) * probe))(kernel)
+  np.testing.assert_array_equal(grad(layers.phase_weight), grad(_phase_weight_einsum))
+  tangent = jax.random.normal(jax.random.key(5), kernel.shape)
+  np.testing.assert_array_equal(jax.jvp(lambda k: layers.phase_weight(k, factors), (kernel,),
+                                        (tangent,))[1],
+                                _phase_weight_einsum(tangent, factors))
+
+
 def test_conv_impl_auto_and_bad_names():
   assert layers.resolve_impl("xla") == "xla" and layers.resolve_impl("gemm") == "gemm"
   assert layers.resolve_impl("auto") == layers.AUTO_IMPL.get(jax.default_backend(), "xla")

@@ -263,6 +263,42 @@ def _shifted(x: jax.Array, axis: int, d: int) -> jax.Array:
   return jax.lax.slice_in_dim(jnp.pad(x, pad), max(d, 0), max(d, 0) + n, axis=axis + 1)
 
 
+def _phase_index(factors: tuple[int, ...]) -> np.ndarray:
+  """Where ``phase_weight`` takes each block from: ``index[c, b, a, p, q, r]`` is the
+  flat kernel tap (``9 i + 3 j + k`` of ``kernel[i, j, k]``) placed at z/y/x shifts
+  ``(c, b, a)`` and x/y/z phases ``(p, q, r)``, or 27 (a zero block). Per axis, phase
+  ``p`` and shift ``d`` fix the tap (``k = f d - p + 1``), so a block holds one tap at
+  most, and every tap lands in exactly one block.
+  """
+  (_, tx), (_, ty), (_, tz) = (_axis_table(f) for f in factors)
+  full = np.einsum("api,bqj,crk->cbapqrijk", tx, ty, tz)
+  full = full.reshape(full.shape[:6] + (KERNEL ** 3,))
+  if not np.all(full.sum(axis=(0, 1, 2, 3, 4, 5)) == 1) or full.sum(-1).max() > 1:
+    raise AssertionError(f"phase table of factors {factors} is not one-to-one")
+  return np.where(full.any(-1), full.argmax(-1), KERNEL ** 3)
+
+
+def phase_weight(kernel: jax.Array, factors: tuple[int, ...]) -> jax.Array:
+  """``up_conv_gemm``'s GEMM weight: ``[shifts x C_in, phases x F]`` holding each of
+  the 27 kernel taps in its (shift, phase) block (``_axis_table``) and zeros elsewhere.
+
+  Rows are ordered ``[shift z, shift y, shift x, C_in]``, columns ``[px, py, pz, F]``.
+  Built by placing the taps, not as an einsum with the 0/1 tables: exactly the same
+  weight, but the einsum, compiled for an H100, took 30 of a C4 training step's 291
+  kernel launches (BUILD_NOTES.md, session 26).
+  """
+  c_in, feats = kernel.shape[-2:]
+  index = _phase_index(tuple(factors))
+  taps = kernel.reshape(KERNEL ** 3, c_in, feats)
+  zero = jnp.zeros((c_in, feats), kernel.dtype)
+  # A stack of static slices (its transpose: slices of the cotangent stacked back):
+  # one fusion each way, and linear ops only, so forward-mode AD works too.
+  blocks = jnp.stack([taps[t] if t < KERNEL ** 3 else zero for t in index.ravel().tolist()])
+  blocks = blocks.reshape(index.shape + (c_in, feats))  # [c, b, a, p, q, r, C, F]
+  blocks = blocks.transpose(0, 1, 2, 6, 3, 4, 5, 7)
+  return blocks.reshape(-1, int(np.prod(factors)) * feats)
+
+
 def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int],
                  compute_dtype: str = "float32") -> jax.Array:
   """``PeriodicUpConv``'s transposed convolution as one GEMM.
@@ -285,10 +321,7 @@ def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int],
   n, sx, sy, sz, _ = x.shape
   feats = kernel.shape[-1]
   tables = [_axis_table(f) for f in factors]
-  # Columns are ordered [shift z, shift y, shift x, C_in]; outputs [px, py, pz, F].
-  (_, tx), (_, ty), (_, tz) = tables
-  w = jnp.einsum("api,bqj,crk,ijkCF->cbaCpqrF", tx, ty, tz, kernel)
-  w = w.reshape(-1, int(np.prod(factors)) * feats)
+  w = phase_weight(kernel, tuple(factors))
   (cols, w), acc = cast_inputs(compute_dtype, x, w)  # w's entries: kernel taps or 0
   for axis, (shifts, _) in enumerate(tables):
     cols = jnp.concatenate([_shifted(cols, axis, d) for d in shifts], axis=-1)
