@@ -238,6 +238,9 @@ _MERGE_PULLBACKS = flags.DEFINE_list("merge_pullbacks", ["1"], "train: TrainConf
                                      "merge_pullbacks values of the rows (1: loss_c's "
                                      "pullback through M vmapped with loss_s's; 0: "
                                      "two passes)")
+_FLAT_PARAMS = flags.DEFINE_list("flat_params", ["1"], "train/kernels: TrainConfig."
+                                 "flat_params values of the rows (1: the steps carry the "
+                                 "parameters as one flat vector; 0: as the tree)")
 _CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: AugmentConfig."
                                       "candidate_search values of the rows (how the "
                                       "failure rows' off-cloth points are found: loop, "
@@ -298,13 +301,15 @@ def train_task() -> list[dict]:
       _, times_s = _timed(lambda r, ac=ac: sample(jax.random.fold_in(key, r), split, vc, ac),
                           max(_REPEATS.value, 20))
       sample_ms[s] = 1e3 * float(np.median(times_s))
-    for k, impl, seeds, cd, ahead, merge, search in itertools.product(
+    for k, impl, seeds, cd, ahead, merge, search, flat in itertools.product(
         map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, map(int, _SEEDS.value),
         _COMPUTE_DTYPE.value, map(int, _SAMPLE_AHEAD.value),
-        [bool(int(m)) for m in _MERGE_PULLBACKS.value], _CANDIDATE_SEARCH.value):
+        [bool(int(m)) for m in _MERGE_PULLBACKS.value], _CANDIDATE_SEARCH.value,
+        [bool(int(f)) for f in _FLAT_PARAMS.value]):
       ac = augment_configs[search]
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-      tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge)
+      tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
+                               flat_params=flat)
       sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
       if seeds == 1:
         run = trainer.make_train_steps(mc, tc, sample_fn, k)
@@ -336,6 +341,7 @@ def train_task() -> list[dict]:
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
              "steps_per_call": k, "conv_impl": impl, "compute_dtype": cd, "seeds": seeds,
              "sample_ahead": ahead, "merge_pullbacks": merge,
+             "flat_params": flat if seeds == 1 else None,  # multi: the tree, per step
              "candidate_search": search, "first_call_s": first,
              "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": _PAPER_STEPS * per_step / 60,
@@ -572,16 +578,17 @@ def kernels_task() -> list[dict]:
         jax.ShapeDtypeStruct((2000, 4, grid * grid, 3), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3, 6), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3), jnp.int32)), sharding)
-    for k, impl, cd, ahead, merge, search in itertools.product(
+    for k, impl, cd, ahead, merge, search, flat in itertools.product(
         map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, _COMPUTE_DTYPE.value,
         map(int, _SAMPLE_AHEAD.value), [bool(int(m)) for m in _MERGE_PULLBACKS.value],
-        _CANDIDATE_SEARCH.value):
+        _CANDIDATE_SEARCH.value, [bool(int(f)) for f in _FLAT_PARAMS.value]):
       if search == "auto":  # as the target's backend resolves it, not this machine's
         search = data_config.AUTO_CANDIDATE_SEARCH.get(
             "cuda" if sharding else jax.default_backend(), "all")
       ac = data_config.AugmentConfig(batch_size=_BATCH.value, candidate_search=search)
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-      tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge)
+      tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
+                               flat_params=flat)
       sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
       run = trainer.make_train_steps(mc, tc, sample_fn, k)
       state = hlo.specs(jax.eval_shape(lambda mc=mc, tc=tc: trainer.init_state(mc, tc)),
@@ -589,7 +596,7 @@ def kernels_task() -> list[dict]:
       counts = hlo.count(run.lower(state, split).compile().as_text())
       row("train_steps", counts, counts.total() / k, "step", grid=grid, steps_per_call=k,
           conv_impl=impl, compute_dtype=cd, sample_ahead=ahead, merge_pullbacks=merge,
-          candidate_search=search, batch_size=ac.batch_size)
+          flat_params=flat, candidate_search=search, batch_size=ac.batch_size)
   params = hlo.specs(jax.eval_shape(lambda: emd.init(rng.stream(0, "init"), e.model)),
                      sharding)
   voxels = hlo.specs(jax.ShapeDtypeStruct(tuple(e.model.voxel_shape), jnp.float32),

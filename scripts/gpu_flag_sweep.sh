@@ -26,9 +26,13 @@ FLAG_SETS=${FLAG_SETS:-"default"}
 # in one vmap before its steps (TrainConfig.sample_ahead; the sampler was 0.30 of
 # 1.71 ms on an H200, session 6). Rows in pairs that differ in candidate_search, the
 # pairs in merge_pullbacks, then sample_ahead. bfloat16 (1.11x on an H200, session 6):
-# TRAIN_TASK="... --compute_dtype=float32,bfloat16". Eight compiles: TRAIN_RUN_S
-# (default 5 PER_RUN_S; rows print as they finish).
-TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2 --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1,0 --candidate_search=all,loop"}
+# TRAIN_TASK="... --compute_dtype=float32,bfloat16". Session 26: the parameters
+# carried as one flat vector (TrainConfig.flat_params; 261 -> 224 launches per step by
+# the deviceless H100 count, after the decoder's phase weights lost 30 more) against
+# the tree (--flat_params=0); candidate_search "loop" is left out (add it with
+# --candidate_search=all,loop). Eight compiles: TRAIN_RUN_S (default 5 PER_RUN_S; rows
+# print as they finish).
+TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2 --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1,0 --candidate_search=all --flat_params=1,0"}
 TRAIN_RUN_S=${TRAIN_RUN_S:-$((5 * PER_RUN_S))}
 # The paper's search budget and the shorter ones that fit issue 6's 20 ms for a 3-step
 # plan by session 13's H100 fit (3.7 ms + 0.42 ms per iteration at 10 instances, ~0.50
@@ -49,7 +53,7 @@ PLAN_RUN_S=${PLAN_RUN_S:-$((6 * PER_RUN_S))}
 # training step and per planner iteration, to set against the deviceless H100 counts
 # of BUILD_NOTES.md session 25 (compiled without the device's autotuning). Runs once,
 # with XLA's default flags, after the timed tasks; KERNELS_TASK="" skips it.
-KERNELS_TASK=${KERNELS_TASK-"--task=kernels --target=local --grid=21 --steps_per_call=200 --conv_impl=gemm --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1 --plan_lengths=3 --grad_mode=reverse,forward --plan_check_every=1"}
+KERNELS_TASK=${KERNELS_TASK-"--task=kernels --target=local --grid=21 --steps_per_call=200 --conv_impl=gemm --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1 --flat_params=1,0 --plan_lengths=3 --grad_mode=reverse,forward --plan_check_every=1"}
 KERNELS_RUN_S=${KERNELS_RUN_S:-$((2 * PER_RUN_S))}
 out=${DEST:+$DEST/flag_sweep.jsonl}
 IFS='|' read -r -a sets <<< "$FLAG_SETS"

@@ -204,6 +204,33 @@ def test_sample_ahead_draws_the_same_batches_and_numbers():
     dataclasses.replace(e.train, sample_ahead=-1)
 
 
+@pytest.mark.parametrize("name,ahead", [("C4", 0), ("C4", 3), ("C6", 0), ("C7", 3)])
+def test_flat_params_give_the_same_numbers(name, ahead):
+  # The steps carry one flat parameter vector: the same losses and parameters,
+  # returned as the usual tree; bit for bit with the Manhattan rules (sign updates),
+  # to the last bit with C7's SGD (p - lr g may round differently when fused).
+  e = _experiment(name, num_steps=7, sample_ahead=ahead)
+  state0 = trainer.init_state(e.model, e.train)
+  out = {}
+  for flat in (False, True):
+    run = trainer.make_train_steps(e.model, dataclasses.replace(e.train, flat_params=flat),
+                                   sheet_sample, 7)
+    out[flat] = run(jax.tree.map(jnp.copy, state0), SHEET)
+  (s0, l0), (s1, l1) = out[False], out[True]
+  assert jax.tree.structure(s1) == jax.tree.structure(s0) and int(s1.step) == 7
+  same = (np.testing.assert_array_equal if e.train.optimizer == "manhattan" else
+          lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9))
+  jax.tree.map(same, l1, l0)
+  jax.tree.map(same, s1.params, s0.params)
+  assert not np.array_equal(s1.params["manipulator"]["state_1"]["kernel"],
+                            state0.params["manipulator"]["state_1"]["kernel"])
+  momentum = trainer.TrainState(state0.step, state0.params,
+                                (jax.tree.map(jnp.zeros_like, state0.params),))
+  run = trainer.make_train_steps(e.model, e.train, sheet_sample, 7)
+  with pytest.raises(ValueError, match="flat_params"):
+    run(momentum, SHEET)
+
+
 def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():
   # A checkpoint written before ModelConfig.compute_dtype existed was made with the
   # default (float32): resuming it with the default is fine, with bfloat16 it is not.
@@ -219,11 +246,13 @@ def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():
 
 
 def test_resume_check_allows_the_rounding_only_fields():
-  # conv_impl and merge_pullbacks change speed and float rounding, not the function: a
-  # run may resume with the other value; a field that changes the numbers may not.
+  # conv_impl, merge_pullbacks and flat_params change speed and float rounding, not the
+  # function: a run may resume with the other value; a field that changes the numbers
+  # may not.
   e = configs.experiment("C4")
   stored = trainer.config_dict(e)
-  other = dataclasses.replace(e, train=dataclasses.replace(e.train, merge_pullbacks=False),
+  train = dataclasses.replace(e.train, merge_pullbacks=False, flat_params=False)
+  other = dataclasses.replace(e, train=train,
                               model=dataclasses.replace(e.model, conv_impl="xla"))
   trainer.check_resumable(stored, trainer.config_dict(other), "wd")
   lr = dataclasses.replace(e, train=dataclasses.replace(e.train, learning_rate=1e-4))

@@ -35,6 +35,12 @@ class TrainConfig:
   # Same gradients up to float rounding (so a resume with the other value is not
   # bit-identical).
   merge_pullbacks: bool = True
+  # The steps of one call carry the parameters as one flat vector (unflattened into
+  # the parameter tree for each step's forward pass, updated as one vector): the
+  # same numbers (bit for bit for the Manhattan rules on the CPU; C7's SGD may round
+  # its last bit otherwise); compiled for an H100, ~40 fewer kernel launches per C4
+  # step than updating 52 parameter arrays one by one (BUILD_NOTES.md, session 26).
+  flat_params: bool = True
 
   def __post_init__(self):
     v.one_of(self, "losses", ("s+c", "s", "s+r"))

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.flatten_util import ravel_pytree
 
 from emdjax import rng
 from emdjax.model import emd
@@ -50,9 +51,10 @@ RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_cal
                     "scan_unroll", "sample_ahead")
 # Model and train fields that change speed, not the function (a resume with another
 # value is not bit-identical, as one on another platform is not). merge_pullbacks:
-# checkpoints from before the field existed were made with False.
+# checkpoints from before the field existed were made with False. flat_params: the
+# same bits for the Manhattan rules on this CPU, last-bit rounding for C7's SGD.
 RESUMABLE_MODEL_FIELDS = ("conv_impl",)
-RESUMABLE_ROUNDING_FIELDS = ("merge_pullbacks",)
+RESUMABLE_ROUNDING_FIELDS = ("merge_pullbacks", "flat_params")
 
 
 class TrainState(NamedTuple):
@@ -99,18 +101,30 @@ def set_learning_rate(state: TrainState, value: float) -> TrainState:
   return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper))
 
 
-def _step_fn(model_config: ModelConfig, train_config: TrainConfig):
+def _step_fn(model_config: ModelConfig, train_config: TrainConfig, unravel=None):
+  """One training step on a ``TrainState``; with ``unravel`` (``ravel_pytree``'s) on
+  one whose ``params`` is the flat parameter vector."""
   names = losses_lib.loss_names(train_config)
   tx = make_optimizer(train_config)
 
   def step(state: TrainState, batch: Any) -> tuple[TrainState, dict[str, jax.Array]]:
-    losses, grads = losses_lib.loss_grads(state.params, batch, model_config, names,
+    params = state.params if unravel is None else unravel(state.params)
+    losses, grads = losses_lib.loss_grads(params, batch, model_config, names,
                                           train_config.merge_pullbacks)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    return TrainState(state.step + 1, optax.apply_updates(state.params, updates),
-                      opt_state), losses
+    updates, opt_state = tx.update(grads, state.opt_state, params)
+    if unravel is None:
+      new = optax.apply_updates(params, updates)
+    else:  # optax.apply_updates' p + u, on the flat vectors (same dtype: float32)
+      new = state.params + ravel_pytree(updates)[0]
+    return TrainState(state.step + 1, new, opt_state), losses
 
   return step
+
+
+def _check_no_param_state(opt_state: Any) -> None:
+  if any(jnp.ndim(x) for x in jax.tree.leaves(opt_state)):
+    raise ValueError("flat_params needs an optimizer without per-parameter state (the "
+                     "paper's rules have none); set TrainConfig.flat_params=False")
 
 
 def make_train_step(model_config: ModelConfig, train_config: TrainConfig) -> Callable:
@@ -134,35 +148,47 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   With ``train_config.sample_ahead = K > 0`` the batches of K steps at a time are
   drawn by one ``vmap`` of ``sample_fn`` over those steps' keys before the steps run
   (many small sampling ops become a few large ones); the keys, and so the batches,
-  are those of sampling inside each step.
+  are those of sampling inside each step. With ``train_config.flat_params`` the steps
+  carry the parameters as one flat vector (``ravel_pytree``), the same numbers with
+  one update instead of one per parameter array.
   """
-  step = _step_fn(model_config, train_config)
   k_augment = rng.stream(train_config.seed, "augment")
   ahead = min(train_config.sample_ahead, num_steps)
   unroll = lambda length: min(train_config.scan_unroll, length)
 
-  def sampling_inside(state: TrainState, data: Any):
+  def sampling_inside(state: TrainState, data: Any, step: Callable):
     def body(state, _):
       return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
     return jax.lax.scan(body, state, None, length=num_steps, unroll=unroll(num_steps))
 
-  def sampled_ahead(state: TrainState, data: Any, length: int):
+  def sampled_ahead(state: TrainState, data: Any, step: Callable, length: int):
     keys = jax.vmap(rng.step_key, in_axes=(None, 0))(
         k_augment, state.step + jnp.arange(length, dtype=state.step.dtype))
     batches = jax.vmap(sample_fn, in_axes=(None, 0))(data, keys)
     return jax.lax.scan(step, state, batches, unroll=unroll(length))
 
-  def in_blocks(state: TrainState, data: Any):
+  def in_blocks(state: TrainState, data: Any, step: Callable):
     blocks, rest = divmod(num_steps, ahead)
-    state, losses = jax.lax.scan(lambda s, _: sampled_ahead(s, data, ahead), state, None,
-                                 length=blocks)
+    state, losses = jax.lax.scan(lambda s, _: sampled_ahead(s, data, step, ahead), state,
+                                 None, length=blocks)
     losses = jax.tree.map(lambda x: x.reshape((blocks * ahead,) + x.shape[2:]), losses)
     if rest:
-      state, tail = sampled_ahead(state, data, rest)
+      state, tail = sampled_ahead(state, data, step, rest)
       losses = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), losses, tail)
     return state, losses
 
-  return jax.jit(in_blocks if ahead else sampling_inside, donate_argnums=0)
+  body = in_blocks if ahead else sampling_inside
+
+  def run(state: TrainState, data: Any):
+    if not train_config.flat_params:
+      return body(state, data, _step_fn(model_config, train_config))
+    _check_no_param_state(state.opt_state)
+    flat, unravel = ravel_pytree(state.params)
+    state, losses = body(state._replace(params=flat), data,
+                         _step_fn(model_config, train_config, unravel))
+    return state._replace(params=unravel(state.params)), losses
+
+  return jax.jit(run, donate_argnums=0)
 
 
 def make_evaluate(model_config: ModelConfig, chunk: int) -> Callable:
