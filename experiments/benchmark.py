@@ -238,9 +238,19 @@ _MERGE_PULLBACKS = flags.DEFINE_list("merge_pullbacks", ["1"], "train: TrainConf
                                      "merge_pullbacks values of the rows (1: loss_c's "
                                      "pullback through M vmapped with loss_s's; 0: "
                                      "two passes)")
-_FLAT_PARAMS = flags.DEFINE_list("flat_params", ["1"], "train/kernels: TrainConfig."
+_FLAT_PARAMS = flags.DEFINE_list("flat_params", ["auto"], "train/kernels: TrainConfig."
                                  "flat_params values of the rows (1: the steps carry the "
-                                 "parameters as one flat vector; 0: as the tree)")
+                                 "parameters as one flat vector; 0: as the tree; auto: "
+                                 "by the platform, the target's for kernels)")
+
+
+def _flat_values() -> list[bool | str]:
+  values = []
+  for f in _FLAT_PARAMS.value:
+    if f not in ("0", "1", "auto"):
+      raise ValueError(f"--flat_params values must be 0, 1 or auto, got {f!r}")
+    values.append("auto" if f == "auto" else f == "1")
+  return values
 _CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: AugmentConfig."
                                       "candidate_search values of the rows (how the "
                                       "failure rows' off-cloth points are found: loop, "
@@ -305,7 +315,9 @@ def train_task() -> list[dict]:
         map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, map(int, _SEEDS.value),
         _COMPUTE_DTYPE.value, map(int, _SAMPLE_AHEAD.value),
         [bool(int(m)) for m in _MERGE_PULLBACKS.value], _CANDIDATE_SEARCH.value,
-        [bool(int(f)) for f in _FLAT_PARAMS.value]):
+        _flat_values()):
+      if flat == "auto":  # the row says what ran
+        flat = trainer.AUTO_FLAT_PARAMS.get(jax.default_backend(), True)
       ac = augment_configs[search]
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
@@ -581,10 +593,12 @@ def kernels_task() -> list[dict]:
     for k, impl, cd, ahead, merge, search, flat in itertools.product(
         map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, _COMPUTE_DTYPE.value,
         map(int, _SAMPLE_AHEAD.value), [bool(int(m)) for m in _MERGE_PULLBACKS.value],
-        _CANDIDATE_SEARCH.value, [bool(int(f)) for f in _FLAT_PARAMS.value]):
+        _CANDIDATE_SEARCH.value, _flat_values()):
       if search == "auto":  # as the target's backend resolves it, not this machine's
         search = data_config.AUTO_CANDIDATE_SEARCH.get(
             "cuda" if sharding else jax.default_backend(), "all")
+      if flat == "auto":  # likewise
+        flat = trainer.AUTO_FLAT_PARAMS.get("gpu" if sharding else jax.default_backend(), True)
       ac = data_config.AugmentConfig(batch_size=_BATCH.value, candidate_search=search)
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,

@@ -281,6 +281,7 @@ def test_benchmark_train_task_times_each_sample_ahead_and_merge(tmp_path):
           for r in rows] == [("train", 0, True, 2), ("train", 0, False, 2),
                              ("train", 2, True, 2), ("train", 2, False, 2)]
   assert {r["candidate_search"] for r in rows} == {"all"}
+  assert {r["flat_params"] for r in rows} == {False}  # "auto", as this CPU resolves it
   for r in rows:
     assert r["steps_per_s"] > 0 and r["sample_batch_ms"] > 0
     np.testing.assert_allclose(r["paper_schedule_min"], 1_250_000 / r["steps_per_s"] / 60)
@@ -289,13 +290,15 @@ def test_benchmark_train_task_times_each_sample_ahead_and_merge(tmp_path):
 def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path):
   out = tmp_path / "kernels.json"
   _run("benchmark.py", "--task=kernels", "--target=local", "--grid=5", "--steps_per_call=2",
-       "--conv_impl=gemm", "--sample_ahead=0", "--plan_lengths=1", "--grad_mode=reverse",
-       "--plan_check_every=1,3", "--prepare=1,0", f"--out={out}")
+       "--conv_impl=gemm", "--sample_ahead=0", "--flat_params=1,0", "--plan_lengths=1",
+       "--grad_mode=reverse", "--plan_check_every=1,3", "--prepare=1,0", f"--out={out}")
   rows = json.load(open(out))["rows"]
-  assert [(r["program"], r.get("check_every"), r.get("prepare")) for r in rows] == [
-      ("train_steps", None, None), ("plan", 1, True), ("plan", 1, False), ("plan", 3, True),
-      ("plan", 3, False)]
-  train, plan1, _, plan3, _ = rows
+  assert [(r["program"], r.get("check_every"), r.get("prepare"), r.get("flat_params"))
+          for r in rows] == [
+      ("train_steps", None, None, True), ("train_steps", None, None, False),
+      ("plan", 1, True, None), ("plan", 1, False, None), ("plan", 3, True, None),
+      ("plan", 3, False, None)]
+  train, _, plan1, _, plan3, _ = rows
   assert train["launches_per_step"] > 10 and train["steps_per_call"] == 2
   assert train["candidate_search"] == "loop"  # "auto", as this CPU backend resolves it
   assert sum(train["by_opcode"].values()) > 0 and train["top_scopes"]

@@ -311,6 +311,38 @@ def test_train_seeds_refuses_bad_seeds_and_workdirs(tmp_path):
     multi.train_seeds(e, [-1], *args, [str(tmp_path / "a")])
 
 
+def test_multi_seed_steps_with_flat_params_equal_the_tree():
+  # Each seed's parameters raveled inside the vmapped steps (what GPUs run by default)
+  # give the same numbers as the tree (the CPU's default).
+  from emdjax.model.config import ModelConfig  # pylint: disable=g-import-not-at-top
+  from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
+  tiny = ModelConfig(features=(4, 4, 8, 8, 8, 16), voxel_shape=(8, 8, 4), m_layers=3)
+  e = configs.experiment("C4")
+  sheet = jax.numpy.zeros(tiny.voxel_shape).at[:3, :3, 0].set(1.0)
+
+  def sample(sheet, key, batch=4):
+    move = jax.random.randint(key, (batch, 2), -1, 2)
+    after = jax.vmap(lambda d: jax.numpy.roll(sheet, (d[0], d[1]), axis=(0, 1)))(move)
+    action = jax.numpy.concatenate([jax.numpy.zeros((batch, 4)), move.astype(np.float32)], 1)
+    return types.SimpleNamespace(s_before=jax.numpy.broadcast_to(sheet, after.shape),
+                                 action=action, s_after=after)
+
+  mesh = parallel.make_mesh(jax.devices()[:1])
+  out = {}
+  for flat in (False, True):
+    tc = dataclasses.replace(e.train, learning_rate=1e-3, flat_params=flat)
+    one = trainer.init_state(tiny, tc)
+    states, keys = parallel.shard_leading(
+        (jax.tree.map(lambda x: jax.numpy.stack([x, x]), one),
+         jax.numpy.stack([jax.random.key(0), jax.random.key(1)])), mesh)
+    run = multi.make_multi_train_steps(tiny, tc, sample, 3, mesh)
+    out[flat] = run(states, keys, jax.device_put(sheet, parallel.replicated(mesh)))
+  (s0, l0), (s1, l1) = out[False], out[True]
+  assert l1["loss_s"].shape == (2, 3) and not np.array_equal(l1["loss_s"][0], l1["loss_s"][1])
+  jax.tree.map(np.testing.assert_array_equal, l1, l0)
+  jax.tree.map(np.testing.assert_array_equal, s1.params, s0.params)
+
+
 # ---------------------------------------------------------------------- simulation
 
 SIM = SimConfig(grid=5, settle_frames=4, rest_speed=10.0)

@@ -226,9 +226,13 @@ def test_flat_params_give_the_same_numbers(name, ahead):
                             state0.params["manipulator"]["state_1"]["kernel"])
   momentum = trainer.TrainState(state0.step, state0.params,
                                 (jax.tree.map(jnp.zeros_like, state0.params),))
-  run = trainer.make_train_steps(e.model, e.train, sheet_sample, 7)
+  run = trainer.make_train_steps(e.model, dataclasses.replace(e.train, flat_params=True),
+                                 sheet_sample, 7)
   with pytest.raises(ValueError, match="flat_params"):
     run(momentum, SHEET)
+  with pytest.raises(ValueError, match="flat_params"):
+    dataclasses.replace(e.train, flat_params="yes")
+  assert trainer.AUTO_FLAT_PARAMS["cpu"] is False and e.train.flat_params == "auto"
 
 
 def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():

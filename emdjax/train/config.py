@@ -7,6 +7,9 @@ import dataclasses
 from emdjax import _validate as v
 
 
+AUTO_FLAT_PARAMS = {"cpu": False}  # TrainConfig.flat_params "auto" per jax backend; else True
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
   """Losses, update rule and schedule. Defaults: the paper's C4 at paper scale."""
@@ -39,8 +42,10 @@ class TrainConfig:
   # the parameter tree for each step's forward pass, updated as one vector): the
   # same numbers (bit for bit for the Manhattan rules on the CPU; C7's SGD may round
   # its last bit otherwise); compiled for an H100, ~40 fewer kernel launches per C4
-  # step than updating 52 parameter arrays one by one (BUILD_NOTES.md, session 26).
-  flat_params: bool = True
+  # step than updating 51 parameter arrays one by one, but 7 % slower on this CPU
+  # (extra copies; BUILD_NOTES.md, session 26). True, False, or "auto" (False on the
+  # CPU, True elsewhere; AUTO_FLAT_PARAMS).
+  flat_params: bool | str = "auto"
 
   def __post_init__(self):
     v.one_of(self, "losses", ("s+c", "s", "s+r"))
@@ -52,3 +57,4 @@ class TrainConfig:
       v.integer_at_least(self, f, 1)
     v.integer_at_least(self, "seed", 0)
     v.integer_at_least(self, "sample_ahead", 0)
+    v.one_of(self, "flat_params", (True, False, "auto"))

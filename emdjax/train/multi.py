@@ -81,15 +81,17 @@ def make_multi_train_steps(model_config: ModelConfig, train_config: TrainConfig,
 
 @functools.lru_cache(maxsize=32)
 def _multi_train_steps(model_config, train_config, sample_fn, num_steps, mesh):
-  step = trainer.make_train_step(model_config, train_config)
+  # scan_unroll: newer TrainConfigs only; it changes speed, not numbers.
+  unroll = min(getattr(train_config, "scan_unroll", 1), num_steps)
 
   def one(state, k_augment, data):
-    def body(state, _):
-      return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
+    def steps(state, data, step):
+      def body(state, _):
+        return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
+      return jax.lax.scan(body, state, None, length=num_steps, unroll=unroll)
 
-    # scan_unroll: newer TrainConfigs only; it changes speed, not numbers.
-    unroll = min(getattr(train_config, "scan_unroll", 1), num_steps)
-    return jax.lax.scan(body, state, None, length=num_steps, unroll=unroll)
+    # Each seed's parameters flat, as trainer.make_train_steps carries them.
+    return trainer.run_steps(steps, state, data, model_config, train_config)
 
   seeds = P(mesh.axis_names[0])
   # check_vma=False: the sampler's while loops start from constants that shard_map's

@@ -40,7 +40,7 @@ from emdjax.model.config import ModelConfig
 from emdjax.optim import manhattan
 from emdjax.train import checkpoint
 from emdjax.train import losses as losses_lib
-from emdjax.train.config import TrainConfig
+from emdjax.train.config import AUTO_FLAT_PARAMS, TrainConfig
 
 if TYPE_CHECKING:
   from emdjax.configs import Experiment
@@ -127,6 +127,27 @@ def _check_no_param_state(opt_state: Any) -> None:
                      "paper's rules have none); set TrainConfig.flat_params=False")
 
 
+def resolve_flat_params(train_config: TrainConfig) -> bool:
+  """``train_config.flat_params`` with "auto" resolved for the default JAX backend."""
+  if train_config.flat_params == "auto":  # by measurement, BUILD_NOTES.md session 26
+    return AUTO_FLAT_PARAMS.get(jax.default_backend(), True)
+  return bool(train_config.flat_params)
+
+
+def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelConfig,
+              train_config: TrainConfig) -> tuple[TrainState, Any]:
+  """``body(state, data, step) -> (state, out)`` with ``step`` a training step, on the
+  parameter tree or (``flat_params``) on the parameters raveled into one vector for
+  the whole of ``body`` (``TrainState`` in and out as usual)."""
+  if not resolve_flat_params(train_config):
+    return body(state, data, _step_fn(model_config, train_config))
+  _check_no_param_state(state.opt_state)
+  flat, unravel = ravel_pytree(state.params)
+  state, out = body(state._replace(params=flat), data,
+                    _step_fn(model_config, train_config, unravel))
+  return state._replace(params=unravel(state.params)), out
+
+
 def make_train_step(model_config: ModelConfig, train_config: TrainConfig) -> Callable:
   """Jitted ``train_step(state, batch) -> (state, losses)``; ``state`` is donated.
 
@@ -148,9 +169,10 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   With ``train_config.sample_ahead = K > 0`` the batches of K steps at a time are
   drawn by one ``vmap`` of ``sample_fn`` over those steps' keys before the steps run
   (many small sampling ops become a few large ones); the keys, and so the batches,
-  are those of sampling inside each step. With ``train_config.flat_params`` the steps
-  carry the parameters as one flat vector (``ravel_pytree``), the same numbers with
-  one update instead of one per parameter array.
+  are those of sampling inside each step. With ``train_config.flat_params`` (resolved
+  for the default backend if "auto") the steps carry the parameters as one flat
+  vector (``ravel_pytree``), the same numbers with one update instead of one per
+  parameter array.
   """
   k_augment = rng.stream(train_config.seed, "augment")
   ahead = min(train_config.sample_ahead, num_steps)
@@ -178,16 +200,7 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
     return state, losses
 
   body = in_blocks if ahead else sampling_inside
-
-  def run(state: TrainState, data: Any):
-    if not train_config.flat_params:
-      return body(state, data, _step_fn(model_config, train_config))
-    _check_no_param_state(state.opt_state)
-    flat, unravel = ravel_pytree(state.params)
-    state, losses = body(state._replace(params=flat), data,
-                         _step_fn(model_config, train_config, unravel))
-    return state._replace(params=unravel(state.params)), losses
-
+  run = lambda state, data: run_steps(body, state, data, model_config, train_config)
   return jax.jit(run, donate_argnums=0)
 
 
