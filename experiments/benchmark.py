@@ -242,15 +242,6 @@ _FLAT_PARAMS = flags.DEFINE_list("flat_params", ["auto"], "train/kernels: TrainC
                                  "flat_params values of the rows (1: the steps carry the "
                                  "parameters as one flat vector; 0: as the tree; auto: "
                                  "by the platform, the target's for kernels)")
-
-
-def _flat_values() -> list[bool | str]:
-  values = []
-  for f in _FLAT_PARAMS.value:
-    if f not in ("0", "1", "auto"):
-      raise ValueError(f"--flat_params values must be 0, 1 or auto, got {f!r}")
-    values.append("auto" if f == "auto" else f == "1")
-  return values
 _CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: AugmentConfig."
                                       "candidate_search values of the rows (how the "
                                       "failure rows' off-cloth points are found: loop, "
@@ -258,6 +249,16 @@ _CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: Augm
 _COMPUTE_DTYPE = flags.DEFINE_list("compute_dtype", ["float32"], "train/train_parts/plan: "
                                    "ModelConfig.compute_dtype values to time")
 _PAPER_STEPS = 1_250_000
+
+
+def _flat_values() -> list[bool | str]:
+  """``--flat_params`` as TrainConfig.flat_params values ("auto" kept)."""
+  values = []
+  for f in _FLAT_PARAMS.value:
+    if f not in ("0", "1", "auto"):
+      raise ValueError(f"--flat_params values must be 0, 1 or auto, got {f!r}")
+    values.append("auto" if f == "auto" else f == "1")
+  return values
 
 
 def _timed(fn, repeats):
@@ -316,12 +317,11 @@ def train_task() -> list[dict]:
         _COMPUTE_DTYPE.value, map(int, _SAMPLE_AHEAD.value),
         [bool(int(m)) for m in _MERGE_PULLBACKS.value], _CANDIDATE_SEARCH.value,
         _flat_values()):
-      if flat == "auto":  # the row says what ran
-        flat = trainer.AUTO_FLAT_PARAMS.get(jax.default_backend(), True)
       ac = augment_configs[search]
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
                                flat_params=flat)
+      flat = trainer.resolve_flat_params(tc)  # the row says what ran
       sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
       if seeds == 1:
         run = trainer.make_train_steps(mc, tc, sample_fn, k)
@@ -353,7 +353,7 @@ def train_task() -> list[dict]:
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
              "steps_per_call": k, "conv_impl": impl, "compute_dtype": cd, "seeds": seeds,
              "sample_ahead": ahead, "merge_pullbacks": merge,
-             "flat_params": flat if seeds == 1 else None,  # multi: the tree, per step
+             "flat_params": flat,
              "candidate_search": search, "first_call_s": first,
              "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": _PAPER_STEPS * per_step / 60,

@@ -24,7 +24,7 @@ FLAG_SETS=${FLAG_SETS:-"default"}
 # M's two pullbacks in one vmapped pass (TrainConfig.merge_pullbacks: 17 of 109 GEMMs
 # fewer per step in the CPU's compiled program), and the batches of a whole call drawn
 # in one vmap before its steps (TrainConfig.sample_ahead; the sampler was 0.30 of
-# 1.71 ms on an H200, session 6). Rows in pairs that differ in candidate_search, the
+# 1.71 ms on an H200, session 6). Rows in pairs that differ in flat_params, the
 # pairs in merge_pullbacks, then sample_ahead. bfloat16 (1.11x on an H200, session 6):
 # TRAIN_TASK="... --compute_dtype=float32,bfloat16". Session 26: the parameters
 # carried as one flat vector (TrainConfig.flat_params; 261 -> 224 launches per step by
