@@ -34,10 +34,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 # The sim config is plain Python; MuJoCo itself is imported only by the sim task, so
 # the train and plan tasks run where MuJoCo is not installed.
+from emdjax.eval import tables  # pylint: disable=g-import-not-at-top,wrong-import-position
 from emdjax.sim.config import SimConfig  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 _TASK = flags.DEFINE_string("task", "sim", "which benchmark to run")
-_OUT = flags.DEFINE_string("out", None, "write the results as JSON here")
+_OUT = flags.DEFINE_string("out", None, "write the results as JSON here (an existing file "
+                           "is refused before any work, unless --overwrite)")
+_OVERWRITE = flags.DEFINE_bool("overwrite", False, "replace an existing --out file")
 _BACKEND = flags.DEFINE_enum("backend", "cpu", ["cpu", "mjx"], "simulator backend")
 _GRID = flags.DEFINE_list("grid", ["21"], "grid sizes")
 _WORLDS = flags.DEFINE_list("worlds", ["2"], "worlds per batch")
@@ -651,13 +654,15 @@ def main(argv):
   if _TASK.value not in TASKS:
     raise app.UsageError(f"--task must be one of {sorted(TASKS)}, got {_TASK.value!r}")
   try:
+    if _OUT.value and not _OVERWRITE.value:
+      tables.refuse_existing([_OUT.value])  # before the work, not after it
     rows = TASKS[_TASK.value]()
-  except (ValueError, FileNotFoundError) as err:  # bad flag values, named by the error
+  except (ValueError, FileNotFoundError, FileExistsError) as err:  # named by the error
     raise app.UsageError(str(err)) from err
   print(_table(rows))
   if _OUT.value:
-    with open(_OUT.value, "w") as f:
-      json.dump({"task": _TASK.value, "command": " ".join(sys.argv), "rows": rows}, f, indent=2)
+    tables.write_json(_OUT.value, {"task": _TASK.value, "command": " ".join(sys.argv),
+                                   "rows": rows}, overwrite=_OVERWRITE.value)
 
 
 if __name__ == "__main__":

@@ -235,6 +235,12 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   speeds = rows[0]["end_speed_m_s"]
   assert 0.5 < speeds["p50"] <= speeds["p90"] <= speeds["max"]  # above rest_speed
   assert "epa_worlds" not in rows[0]  # C MuJoCo: no EPA count
+  # An existing --out is refused before any work and left as it was.
+  before = out.read_bytes()
+  again = _run("benchmark.py", "--task=sim", "--backend=cpu", "--grid=5", "--worlds=2",
+               "--steps=20", "--repeats=0", f"--out={out}", check=False)
+  assert again.returncode != 0 and "refusing to overwrite" in again.stderr
+  assert out.read_bytes() == before
   # From stored (here: flat-start, i.e. dragged) states of a dataset, even an unfinished one.
   data = tmp_path / "data"
   w = dataset.DatasetWriter(str(data), {"a": 1}, 4, 2, 25, 2,
