@@ -247,9 +247,16 @@ def test_prepare_gives_the_same_manipulation_and_action_gradient(name, dtype):
                             residual=base.residual, compute_dtype=dtype)
   params = _params(dataclasses.replace(cfg, compute_dtype="float32"))
   prepared = emd.prepare(params, cfg)
-  # Encoder and decoder pass through; M's transitions are stacked, the contraction
-  # padded to a multiple of 32 with zero rows, in the compute dtype.
-  assert prepared["encoder"] is params["encoder"] and prepared["decoder"] is params["decoder"]
+  # The encoder passes through; M's transitions are stacked, the contraction padded
+  # to a multiple of 32 with zero rows, in the compute dtype; the decoder's GEMM
+  # up-convolutions (TINY: the last three, factor 2) carry their GEMM weights.
+  assert prepared["encoder"] is params["encoder"]
+  dec = prepared["decoder"]
+  assert [sorted(dec[f"upconv_{k}"]) for k in range(6)] == (
+      [["bias", "kernel"]] * 3 + [["bias", "phase_weight"]] * 3)
+  w = dec["upconv_5"]["phase_weight"]
+  # factors (2, 2, 1): shifts 2 x 2 x 3 of 4 input features, phases 2 x 2 x 1 of 1.
+  assert w.dtype == jnp.dtype(dtype) and w.shape == (12 * 4, 4 * 1)
   transitions = prepared["manipulator"]["prepared_transitions"]
   assert len(transitions) == cfg.m_layers - 1
   size = cfg.latent_size
@@ -271,3 +278,13 @@ def test_prepare_gives_the_same_manipulation_and_action_gradient(name, dtype):
   model = emd.make_model(cfg)
   np.testing.assert_allclose(model.manipulate(model.prepare(params), latent, action),
                              model.manipulate(params, latent, action), atol=1e-6)
+  # The decoder's weights hold the same numbers, placed: the same voxels and latent
+  # gradients (both modes, as the voxel planner takes them), bit for bit.
+  np.testing.assert_array_equal(emd.decode(prepared, latent, cfg),
+                                emd.decode(params, latent, cfg))
+  voxel_loss = lambda p, z: jnp.sum(jnp.sin(emd.decode(p, z, cfg)))
+  np.testing.assert_array_equal(jax.grad(voxel_loss, 1)(prepared, latent),
+                                jax.grad(voxel_loss, 1)(params, latent))
+  np.testing.assert_array_equal(
+      jax.jvp(lambda z: voxel_loss(prepared, z), (latent,), (action.sum() + latent,))[1],
+      jax.jvp(lambda z: voxel_loss(params, z), (latent,), (action.sum() + latent,))[1])

@@ -59,17 +59,26 @@ class Decoder(nn.Module):
   def __call__(self, latent: jax.Array) -> jax.Array:
     cfg = self.config
     n = len(cfg.features)
-    shapes = layers.encoder_shapes(cfg.voxel_shape, n)
-    x = latent.reshape((latent.shape[0],) + shapes[-1] + (-1,))
-    out_features = tuple(reversed(cfg.features[:-1])) + (1,)
-    for layer, features in enumerate(out_features):
-      x = layers.PeriodicUpConv(features, shapes[n - 1 - layer], cfg.upsample, cfg.conv_init,
-                                cfg.conv_impl, cfg.compute_dtype, name=f"upconv_{layer}")(x)
+    x = latent.reshape((latent.shape[0],) + layers.encoder_shapes(cfg.voxel_shape, n)[-1]
+                       + (-1,))
+    for layer, (name, kwargs, _) in enumerate(_up_conv_specs(cfg)):
+      x = layers.PeriodicUpConv(**kwargs, name=name)(x)
       if layer < n - 1 or cfg.decoder_output == "tanh":
         x = jnp.tanh(x)
       else:
         x = jnp.clip(x, 0.0, 1.0)
     return x[..., 0]
+
+
+def _up_conv_specs(cfg: ModelConfig) -> list[tuple[str, dict[str, Any], tuple[int, ...]]]:
+  """The decoder's layers: ``(name, PeriodicUpConv fields, input spatial shape)``."""
+  n = len(cfg.features)
+  shapes = layers.encoder_shapes(cfg.voxel_shape, n)
+  out_features = tuple(reversed(cfg.features[:-1])) + (1,)
+  return [(f"upconv_{layer}",
+           dict(features=features, out_shape=shapes[n - 1 - layer], mode=cfg.upsample,
+                init_scale=cfg.conv_init, impl=cfg.conv_impl, compute_dtype=cfg.compute_dtype),
+           shapes[n - layer]) for layer, features in enumerate(out_features)]
 
 
 class _DenseParams(nn.Module):
@@ -278,20 +287,31 @@ def prepare(params: Params, config: ModelConfig) -> Params:
   With the kernels prepared before the loop it launches 114 and copies none of them
   (``experiments/benchmark.py --task=kernels``; BUILD_NOTES.md, session 25). The
   stacked kernels' contraction is zero-padded to a multiple of 32 (as XLA's GPU GEMMs
-  pad it anyway) and cast to ``config.compute_dtype``. Encoder and decoder
+  pad it anyway) and cast to ``config.compute_dtype``.
+
+  The decoder's GEMM up-convolutions get their GEMM weights built once likewise
+  (``layers.PeriodicUpConv.prepared``; its ``kernel`` is replaced by the
+  ``phase_weight``), for the voxel planner, which decodes in every iteration. Encoder
   parameters are passed through. Not for training: gradients would reach the
-  stacked copy, not ``state_k``/``action_k``.
+  prepared copies, not the parameters they were built from.
 
   Args:
     params: model parameters (``init``).
     config: the model configuration.
 
   Returns:
-    params with ``params["manipulator"]`` replaced by the stacked transitions.
+    params with ``params["manipulator"]`` replaced by the stacked transitions and the
+    decoder's up-convolution kernels by their GEMM weights (where it has any).
   """
   m = params["manipulator"]
   if _PREPARED in m:
     return params
+  decoder = dict(params["decoder"])
+  for name, kwargs, in_shape in _up_conv_specs(config):
+    layer = decoder[name]
+    w = layers.PeriodicUpConv(**kwargs).prepared(layer["kernel"], in_shape)
+    if w is not None:
+      decoder[name] = {layers.PHASE_WEIGHT: w, "bias": layer["bias"]}
   transitions = []
   for k in range(config.m_layers - 1):
     kernel, bias = m[f"state_{k}"]["kernel"], m[f"state_{k}"]["bias"]
@@ -301,7 +321,7 @@ def prepare(params: Params, config: ModelConfig) -> Params:
     kernel = jnp.pad(kernel, ((0, pad), (0, 0)))
     (kernel,), _ = layers.cast_inputs(config.compute_dtype, kernel)
     transitions.append((kernel, bias))
-  return {**params, "manipulator": {_PREPARED: tuple(transitions)}}
+  return {**params, "manipulator": {_PREPARED: tuple(transitions)}, "decoder": decoder}
 
 
 def decode(params: Params, latent: jax.typing.ArrayLike, config: ModelConfig) -> jax.Array:

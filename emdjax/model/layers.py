@@ -139,16 +139,27 @@ class PeriodicUpConv(nn.Module):
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    kernel, bias = _kernel_and_bias(self, x.shape[-1])
     factors = tuple(-(-o // i) for o, i in zip(self.out_shape, x.shape[1:4]))
     impl = resolve_impl(self.impl)
+    if self.has_variable("params", PHASE_WEIGHT):  # prepared (prepare_up_conv)
+      bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
+      y = up_conv_gemm(x, None, factors, self.compute_dtype,
+                       weight=self.get_variable("params", PHASE_WEIGHT))
+    else:
+      kernel, bias = _kernel_and_bias(self, x.shape[-1])
+      y = self._up_conv(x, kernel, factors, impl)
+    y = y[:, :self.out_shape[0], :self.out_shape[1], :self.out_shape[2]]
+    return y + bias
+
+  def _up_conv(self, x: jax.Array, kernel: jax.Array, factors: tuple[int, ...],
+               impl: str) -> jax.Array:
     if self.mode == "resize" or factors == (1, 1, 1):
       for axis, f in enumerate(factors):
         x = jnp.repeat(x, f, axis=axis + 1)
-      y = _periodic_conv(x, kernel, (1, 1, 1), impl, self.compute_dtype)
-    elif self.mode == "transpose" and impl == "gemm":
-      y = up_conv_gemm(x, kernel, factors, self.compute_dtype)
-    elif self.mode == "transpose":
+      return _periodic_conv(x, kernel, (1, 1, 1), impl, self.compute_dtype)
+    if self.mode == "transpose" and impl == "gemm":
+      return up_conv_gemm(x, kernel, factors, self.compute_dtype)
+    if self.mode == "transpose":
       # Factor f turns n voxels into f (n - 1) + 1 dilated entries; f n outputs of a
       # VALID 3-kernel need f n + 2. z: zero pad (1, f), as a 'SAME' transposed
       # convolution. x, y with f > 1: append the first voxel (wrap) before dilation,
@@ -158,12 +169,25 @@ class PeriodicUpConv(nn.Module):
       wrap = [(0, 0)] + [(0, 1) if f > 1 else (1, 1) for f in factors[:2]] + [(0, 0)] * 2
       x = jnp.pad(x, wrap, mode="wrap")
       pads = [(1, 0) if f > 1 else (0, 0) for f in factors[:2]] + [(1, factors[2])]
-      y = jax.lax.conv_general_dilated(x, kernel, (1, 1, 1), pads, lhs_dilation=factors,
-                                       dimension_numbers=_DIMS, preferred_element_type=acc)
-    else:
-      raise ValueError(f"PeriodicUpConv.mode must be 'transpose' or 'resize', got {self.mode!r}")
-    y = y[:, :self.out_shape[0], :self.out_shape[1], :self.out_shape[2]]
-    return y + bias
+      return jax.lax.conv_general_dilated(x, kernel, (1, 1, 1), pads, lhs_dilation=factors,
+                                          dimension_numbers=_DIMS, preferred_element_type=acc)
+    raise ValueError(f"PeriodicUpConv.mode must be 'transpose' or 'resize', got {self.mode!r}")
+
+  def prepared(self, kernel: jax.Array, in_shape: Sequence[int]) -> jax.Array | None:
+    """The GEMM weight ``__call__`` would build from ``kernel`` for an input of spatial
+    shape ``in_shape`` (``phase_weight``, in the compute dtype), or None where this
+    layer does not multiply by one (not a gemm transposed up-convolution)."""
+    factors = tuple(-(-o // i) for o, i in zip(self.out_shape, in_shape))
+    if (self.mode != "transpose" or factors == (1, 1, 1)
+        or resolve_impl(self.impl) != "gemm"):
+      return None
+    (w,), _ = cast_inputs(self.compute_dtype, phase_weight(kernel, factors))
+    return w
+
+
+# The parameter name of a prepared up-convolution's GEMM weight (PeriodicUpConv.prepared;
+# it replaces the layer's "kernel", for calls that never train it, e.g. a planner's).
+PHASE_WEIGHT = "phase_weight"
 
 
 IMPLS = CONV_IMPLS
@@ -299,8 +323,8 @@ def phase_weight(kernel: jax.Array, factors: tuple[int, ...]) -> jax.Array:
   return blocks.reshape(-1, int(np.prod(factors)) * feats)
 
 
-def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int],
-                 compute_dtype: str = "float32") -> jax.Array:
+def up_conv_gemm(x: jax.Array, kernel: jax.Array | None, factors: Sequence[int],
+                 compute_dtype: str = "float32", weight: jax.Array | None = None) -> jax.Array:
   """``PeriodicUpConv``'s transposed convolution as one GEMM.
 
   Output voxel ``f i + p`` of a transposed convolution reads the input only at a few
@@ -317,11 +341,13 @@ def up_conv_gemm(x: jax.Array, kernel: jax.Array, factors: Sequence[int],
     kernel: [3, 3, 3, C_in, F].
     factors: up-sampling factor per spatial axis.
     compute_dtype: operand dtype (``cast_inputs``); the unfolding runs in it too.
+    weight: ``phase_weight(kernel, factors)`` built beforehand (``kernel`` unused), e.g.
+      once outside a loop that calls this many times.
   """
   n, sx, sy, sz, _ = x.shape
-  feats = kernel.shape[-1]
   tables = [_axis_table(f) for f in factors]
-  w = phase_weight(kernel, tuple(factors))
+  w = phase_weight(kernel, tuple(factors)) if weight is None else weight
+  feats = w.shape[-1] // int(np.prod(factors))
   (cols, w), acc = cast_inputs(compute_dtype, x, w)  # w's entries: kernel taps or 0
   for axis, (shifts, _) in enumerate(tables):
     cols = jnp.concatenate([_shifted(cols, axis, d) for d in shifts], axis=-1)
