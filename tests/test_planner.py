@@ -398,17 +398,20 @@ def test_forward_grad_mode_through_the_real_model():
   assert float(jnp.abs(g_rev).max()) > 0
 
 
-def test_real_model_plans_alike_with_and_without_prepared_params():
-  # The real model's planner stacks M's kernels once (Model.prepare) before the
-  # search; a Model without prepare plans on the raw parameters. Same search.
+@pytest.mark.parametrize("mode", ["latent", "voxel"])
+def test_real_model_plans_alike_with_and_without_prepared_params(mode):
+  # The real model's planner stacks M's kernels and builds the decoder's GEMM weights
+  # once (Model.prepare) before the search; a Model without prepare plans on the raw
+  # parameters. Same search, in both modes (voxel mode decodes every iteration).
   model, params, start, goal = _real_model_task(1)
-  pc = PlanConfig(max_iterations=12, patience=12, num_instances=3)
+  pc = PlanConfig(max_iterations=12, patience=12, num_instances=3, mode=mode)
   fast = planner.plan(model, params, start, goal, 2, jax.random.key(2), pc)
   raw = planner.plan(model._replace(prepare=None), params, start, goal, 2,
                      jax.random.key(2), pc)
   assert int(fast.iterations) == int(raw.iterations) == 12
   np.testing.assert_allclose(fast.losses, raw.losses, rtol=1e-5)
   np.testing.assert_allclose(fast.instance_plans, raw.instance_plans, atol=1e-5)
+  np.testing.assert_allclose(fast.predicted, raw.predicted, atol=1e-5)
 
 
 class TestBadInput:
