@@ -28,8 +28,9 @@ FLAG_SETS=${FLAG_SETS:-"default"}
 # pairs in merge_pullbacks, then sample_ahead. bfloat16 (1.11x on an H200, session 6):
 # TRAIN_TASK="... --compute_dtype=float32,bfloat16". Session 26: the parameters
 # carried as one flat vector (TrainConfig.flat_params; 261 -> 224 launches per step by
-# the deviceless H100 count, after the decoder's phase weights lost 30 more) against
-# the tree (--flat_params=0); candidate_search "loop" is left out (add it with
+# the deviceless H100 count, after the decoder's phase weights lost 30 more; 206.6
+# with M's kernels stored [out, in] in it, session 27) against the tree
+# (--flat_params=0); candidate_search "loop" is left out (add it with
 # --candidate_search=all,loop). Eight compiles: TRAIN_RUN_S (default 5 PER_RUN_S; rows
 # print as they finish).
 TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2 --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1,0 --candidate_search=all --flat_params=1,0"}

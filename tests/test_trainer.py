@@ -235,6 +235,28 @@ def test_flat_params_give_the_same_numbers(name, ahead):
   assert trainer.AUTO_FLAT_PARAMS["cpu"] is False and e.train.flat_params == "auto"
 
 
+def test_flat_layout_stores_m_kernels_out_by_in_and_views_them_back():
+  # ravel_params: M's 2-D kernels lie in the flat vector as [out, in] (as their weight
+  # gradients come out of the GEMMs), every other leaf as ravel_pytree lays it; the
+  # unravel gives the tree back exactly.
+  e = _experiment("C4", num_steps=1)
+  params = trainer.init_state(e.model, e.train).params
+  flat, unravel = trainer.ravel_params(params)
+  pieces = []
+  for path, x in jax.tree_util.tree_flatten_with_path(params)[0]:
+    keys = [p.key for p in path]
+    if keys[0] == "manipulator" and keys[-1] == "kernel":
+      x = x.T
+    pieces.append(np.ravel(x))
+  np.testing.assert_array_equal(flat, np.concatenate(pieces))
+  assert flat.size == emd.param_count(params)
+  back = unravel(flat)
+  assert jax.tree.structure(back) == jax.tree.structure(params)
+  jax.tree.map(np.testing.assert_array_equal, back, params)
+  assert back["manipulator"]["state_1"]["kernel"].shape == (
+      params["manipulator"]["state_1"]["kernel"].shape)
+
+
 def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():
   # A checkpoint written before ModelConfig.compute_dtype existed was made with the
   # default (float32): resuming it with the default is fine, with bfloat16 it is not.

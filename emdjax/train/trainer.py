@@ -101,8 +101,31 @@ def set_learning_rate(state: TrainState, value: float) -> TrainState:
   return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper))
 
 
+def _flat_layout(tree: Any) -> Any:
+  """``tree`` with M's kernels transposed to ``[out, in]`` (its own inverse).
+
+  The flat parameter vector stores them so: their weight gradients come out of the
+  GEMMs as ``[out, in]``, and stored ``[in, out]`` each was copied by a transposing
+  fusion of its own into the update (18 of a C4 step's 224 kernel launches in the
+  deviceless H100 compile, BUILD_NOTES.md session 27); stored ``[out, in]`` the update
+  reads them as they come. Transposes only move numbers.
+  """
+  def leaf(path, x):
+    keys = [getattr(p, "key", None) for p in path]
+    m_kernel = keys[0] == "manipulator" and keys[-1] == "kernel" and jnp.ndim(x) == 2
+    return x.T if m_kernel else x
+  return jax.tree_util.tree_map_with_path(leaf, tree)
+
+
+def ravel_params(params: Any) -> tuple[jax.Array, Callable[[jax.Array], Any]]:
+  """``ravel_pytree`` of ``params`` in the flat layout of ``flat_params``
+  (``_flat_layout``): the flat vector and the function that views it as the tree."""
+  flat, unravel = ravel_pytree(_flat_layout(params))
+  return flat, lambda v: _flat_layout(unravel(v))
+
+
 def _step_fn(model_config: ModelConfig, train_config: TrainConfig, unravel=None):
-  """One training step on a ``TrainState``; with ``unravel`` (``ravel_pytree``'s) on
+  """One training step on a ``TrainState``; with ``unravel`` (``ravel_params``') on
   one whose ``params`` is the flat parameter vector."""
   names = losses_lib.loss_names(train_config)
   tx = make_optimizer(train_config)
@@ -115,7 +138,7 @@ def _step_fn(model_config: ModelConfig, train_config: TrainConfig, unravel=None)
     if unravel is None:
       new = optax.apply_updates(params, updates)
     else:  # optax.apply_updates' p + u, on the flat vectors (same dtype: float32)
-      new = state.params + ravel_pytree(updates)[0]
+      new = state.params + ravel_params(updates)[0]
     return TrainState(state.step + 1, new, opt_state), losses
 
   return step
@@ -142,7 +165,7 @@ def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelC
   if not resolve_flat_params(train_config):
     return body(state, data, _step_fn(model_config, train_config))
   _check_no_param_state(state.opt_state)
-  flat, unravel = ravel_pytree(state.params)
+  flat, unravel = ravel_params(state.params)
   state, out = body(state._replace(params=flat), data,
                     _step_fn(model_config, train_config, unravel))
   return state._replace(params=unravel(state.params)), out
@@ -171,7 +194,7 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   (many small sampling ops become a few large ones); the keys, and so the batches,
   are those of sampling inside each step. With ``train_config.flat_params`` (resolved
   for the default backend if "auto") the steps carry the parameters as one flat
-  vector (``ravel_pytree``), the same numbers with one update instead of one per
+  vector (``ravel_params``), the same numbers with one update instead of one per
   parameter array.
   """
   k_augment = rng.stream(train_config.seed, "augment")
