@@ -141,7 +141,7 @@ class PeriodicUpConv(nn.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     factors = tuple(-(-o // i) for o, i in zip(self.out_shape, x.shape[1:4]))
     impl = resolve_impl(self.impl)
-    if self.has_variable("params", PHASE_WEIGHT):  # prepared (prepare_up_conv)
+    if self.has_variable("params", PHASE_WEIGHT):  # prepared (emd.prepare, self.prepared)
       bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
       y = up_conv_gemm(x, None, factors, self.compute_dtype,
                        weight=self.get_variable("params", PHASE_WEIGHT))
