@@ -137,9 +137,13 @@ class PeriodicUpConv(nn.Module):
   impl: str = "xla"  # "xla": lax.conv_general_dilated; "gemm": up_conv_gemm; "auto"
   compute_dtype: str = "float32"  # operands of the convolution (cast_inputs)
 
+  def _factors(self, in_shape: Sequence[int]) -> tuple[int, ...]:
+    """Up-sampling factor per axis for an input of spatial shape ``in_shape``."""
+    return tuple(-(-o // i) for o, i in zip(self.out_shape, in_shape))
+
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
-    factors = tuple(-(-o // i) for o, i in zip(self.out_shape, x.shape[1:4]))
+    factors = self._factors(x.shape[1:4])
     impl = resolve_impl(self.impl)
     if self.has_variable("params", PHASE_WEIGHT):  # prepared (emd.prepare, self.prepared)
       bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
@@ -177,7 +181,7 @@ class PeriodicUpConv(nn.Module):
     """The GEMM weight ``__call__`` would build from ``kernel`` for an input of spatial
     shape ``in_shape`` (``phase_weight``, in the compute dtype), or None where this
     layer does not multiply by one (not a gemm transposed up-convolution)."""
-    factors = tuple(-(-o // i) for o, i in zip(self.out_shape, in_shape))
+    factors = self._factors(in_shape)
     if (self.mode != "transpose" or factors == (1, 1, 1)
         or resolve_impl(self.impl) != "gemm"):
       return None
