@@ -235,26 +235,49 @@ def test_flat_params_give_the_same_numbers(name, ahead):
   assert trainer.AUTO_FLAT_PARAMS["cpu"] is False and e.train.flat_params == "auto"
 
 
-def test_flat_layout_stores_m_kernels_out_by_in_and_views_them_back():
-  # ravel_params: M's 2-D kernels lie in the flat vector as [out, in] (as their weight
-  # gradients come out of the GEMMs), every other leaf as ravel_pytree lays it; the
-  # unravel gives the tree back exactly.
-  e = _experiment("C4", num_steps=1)
+@pytest.mark.parametrize("every", [True, False])
+def test_flat_layout_stores_m_stacked_padded_out_by_in_and_views_it_back(every):
+  # flatten_params: M's transition k lies in the flat vector as one [out, K] block,
+  # [state_k | action_k | zeros] with K a multiple of emd.K_ALIGN (as the GEMMs read
+  # it), then its bias; E and D as ravel_pytree lays them. The views give the step's
+  # stacked form and the parameter tree back exactly. Without action_every_layer (C0)
+  # M reads the action only at its first transition.
+  e = _experiment(num_steps=1)
+  e = dataclasses.replace(e, model=dataclasses.replace(e.model, action_every_layer=every))
   params = trainer.init_state(e.model, e.train).params
-  flat, unravel = trainer.ravel_params(params)
-  pieces = []
-  for path, x in jax.tree_util.tree_flatten_with_path(params)[0]:
-    keys = [p.key for p in path]
-    if keys[0] == "manipulator" and keys[-1] == "kernel":
-      x = x.T
-    pieces.append(np.ravel(x))
-  np.testing.assert_array_equal(flat, np.concatenate(pieces))
-  assert flat.size == emd.param_count(params)
-  back = unravel(flat)
+  m = params["manipulator"]
+  flat = trainer.flatten_params(params)
+  transitions = []
+  for k in range(e.model.m_layers - 1):
+    rows = [m[f"state_{k}"]["kernel"]]
+    if f"action_{k}" in m:
+      rows.append(m[f"action_{k}"]["kernel"])
+    kernel = np.concatenate(rows)
+    assert (k == 0 or every) == (f"action_{k}" in m)
+    pad = -kernel.shape[0] % emd.K_ALIGN
+    size = e.model.latent_size
+    assert kernel.shape[0] == (size if k == 0 else 2 * size) + (
+        e.model.action_size if f"action_{k}" in m else 0)
+    kernel = np.concatenate([kernel, np.zeros((pad, kernel.shape[1]), np.float32)])
+    transitions.append((kernel, m[f"state_{k}"]["bias"]))
+  pieces = [np.ravel(x) for x in jax.tree.leaves(params["decoder"])]
+  pieces += [np.ravel(x) for x in jax.tree.leaves(params["encoder"])]
+  pieces += [np.ravel(x) for k, b in transitions for x in (k.T, b)]
+  np.testing.assert_array_equal(flat.vector, np.concatenate(pieces))
+  step = flat.to_step(flat.vector)
+  assert jax.tree.structure(step) == jax.tree.structure(
+      {**params, "manipulator": {emd.PREPARED: tuple(transitions)}})
+  jax.tree.map(np.testing.assert_array_equal, step["manipulator"][emd.PREPARED],
+               tuple(transitions))
+  np.testing.assert_array_equal(flat.from_step(step), flat.vector)
+  back = flat.to_params(flat.vector)
   assert jax.tree.structure(back) == jax.tree.structure(params)
   jax.tree.map(np.testing.assert_array_equal, back, params)
-  assert back["manipulator"]["state_1"]["kernel"].shape == (
-      params["manipulator"]["state_1"]["kernel"].shape)
+  # The stacked form is a model parameter form: M computes the same function from it.
+  latent = jnp.linspace(-1, 1, e.model.latent_size)
+  action = jnp.linspace(-0.5, 0.5, e.model.action_size)
+  np.testing.assert_allclose(emd.manipulate(step, latent, action, e.model),
+                             emd.manipulate(params, latent, action, e.model), atol=1e-6)
 
 
 def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():

@@ -259,19 +259,19 @@ def manipulate(params: Params, latent: jax.typing.ArrayLike, action: jax.typing.
   latent = _check_shape("latent", latent, (config.latent_size,))
   action = _check_shape("action", action, (config.action_size,))
   m = params["manipulator"]
-  if _PREPARED in m:
+  if PREPARED in m:
     with jax.named_scope("Manipulator"):  # as Flax names the module's ops
-      out = _m_transitions(m[_PREPARED], latent, action, config)
+      out = _m_transitions(m[PREPARED], latent, action, config)
   else:
     out = Manipulator(config).apply({"params": m}, latent[None], action[None])[0]
   return layers.discretize(out, config.resolution) if config.discretize else out
 
 
-_PREPARED = "prepared_transitions"
+PREPARED = "prepared_transitions"  # M's key for stacked transitions
 # Contraction lengths are padded to a multiple of this. XLA's H100 GEMMs pad an
 # unaligned contraction themselves (1030 -> 1056), inside a loop every iteration;
 # with 16 (1030 -> 1040) they still padded 1040 to 1056 there.
-_K_ALIGN = 32
+K_ALIGN = 32
 
 
 def prepare(params: Params, config: ModelConfig) -> Params:
@@ -304,7 +304,7 @@ def prepare(params: Params, config: ModelConfig) -> Params:
     decoder's up-convolution kernels by their GEMM weights (where it has any).
   """
   m = params["manipulator"]
-  if _PREPARED in m:
+  if PREPARED in m:
     return params
   decoder = dict(params["decoder"])
   for name, kwargs, in_shape in _up_conv_specs(config):
@@ -313,15 +313,40 @@ def prepare(params: Params, config: ModelConfig) -> Params:
     if w is not None:
       decoder[name] = {layers.PHASE_WEIGHT: w, "bias": layer["bias"]}
   transitions = []
-  for k in range(config.m_layers - 1):
-    kernel, bias = m[f"state_{k}"]["kernel"], m[f"state_{k}"]["bias"]
-    if _has_action(config, k):
-      kernel = jnp.concatenate([kernel, m[f"action_{k}"]["kernel"]], axis=0)
-    pad = -kernel.shape[0] % _K_ALIGN
-    kernel = jnp.pad(kernel, ((0, pad), (0, 0)))
+  for kernel, bias in stack_transitions(m, K_ALIGN):
     (kernel,), _ = layers.cast_inputs(config.compute_dtype, kernel)
     transitions.append((kernel, bias))
-  return {**params, "manipulator": {_PREPARED: tuple(transitions)}, "decoder": decoder}
+  return {**params, "manipulator": {PREPARED: tuple(transitions)}, "decoder": decoder}
+
+
+def stack_transitions(m: Params, align: int = 1) -> tuple[tuple[jax.Array, jax.Array], ...]:
+  """M's parameters (``params["manipulator"]``) as one ``(kernel, bias)`` per
+  transition, the form ``manipulate`` also takes as ``{PREPARED: transitions}``.
+
+  Transition ``k``'s kernel is ``[state_k; action_k]`` (the action rows where it reads
+  the action), then zero rows up to a multiple of ``align`` rows; ``bias`` is
+  ``state_k``'s. Kernels keep their dtype. ``unstack_transitions`` inverts it.
+  """
+  transitions = []
+  for k in range(sum(name.startswith("state_") for name in m)):
+    kernel, bias = m[f"state_{k}"]["kernel"], m[f"state_{k}"]["bias"]
+    if f"action_{k}" in m:
+      kernel = jnp.concatenate([kernel, m[f"action_{k}"]["kernel"]], axis=0)
+    kernel = jnp.pad(kernel, ((0, -kernel.shape[0] % align), (0, 0)))
+    transitions.append((kernel, bias))
+  return tuple(transitions)
+
+
+def unstack_transitions(transitions, like: Params) -> Params:
+  """M's parameter tree from ``stack_transitions``' output; ``like`` is an M tree (or
+  its ``jax.ShapeDtypeStruct``s) giving the layers and their shapes."""
+  m = {}
+  for k, (kernel, bias) in enumerate(transitions):
+    rows = like[f"state_{k}"]["kernel"].shape[0]
+    m[f"state_{k}"] = {"kernel": kernel[:rows], "bias": bias}
+    if f"action_{k}" in like:
+      m[f"action_{k}"] = {"kernel": kernel[rows:rows + like[f"action_{k}"]["kernel"].shape[0]]}
+  return m
 
 
 def decode(params: Params, latent: jax.typing.ArrayLike, config: ModelConfig) -> jax.Array:

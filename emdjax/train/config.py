@@ -41,10 +41,10 @@ class TrainConfig:
   # The steps of one call carry the parameters as one flat vector (unflattened into
   # the parameter tree for each step's forward pass, updated as one vector): the
   # same numbers (bit for bit for the Manhattan rules on the CPU; C7's SGD may round
-  # its last bit otherwise); compiled for an H100, ~55 fewer kernel launches per C4
-  # step than updating 51 parameter arrays one by one (M's kernels stored [out, in]
-  # in it: trainer.ravel_params), but 7 % slower on this CPU (extra copies;
-  # BUILD_NOTES.md, sessions 26-27). True, False, or "auto" (False on the CPU, True
+  # its last bit otherwise); compiled for an H100, ~69 fewer kernel launches per C4
+  # step than updating 51 parameter arrays one by one (M's transitions stacked and
+  # padded as its GEMMs read them, [out, in]: trainer.flatten_params), but 7 % slower
+  # on this CPU (extra copies; BUILD_NOTES.md, sessions 26-28). True, False, or "auto" (False on the CPU, True
   # elsewhere; AUTO_FLAT_PARAMS).
   flat_params: bool | str = "auto"
 

@@ -102,7 +102,8 @@ def set_learning_rate(state: TrainState, value: float) -> TrainState:
 
 
 def _flat_layout(tree: Any) -> Any:
-  """``tree`` with M's kernels transposed to ``[out, in]`` (its own inverse).
+  """``tree`` (``_step_tree``'s form) with M's kernels transposed to ``[out, in]``
+  (its own inverse).
 
   The flat parameter vector stores them so: their weight gradients come out of the
   GEMMs as ``[out, in]``, and stored ``[in, out]`` each was copied by a transposing
@@ -111,34 +112,66 @@ def _flat_layout(tree: Any) -> Any:
   reads them as they come. Transposes only move numbers.
   """
   def leaf(path, x):
-    keys = [getattr(p, "key", None) for p in path]
-    m_kernel = keys[0] == "manipulator" and keys[-1] == "kernel" and jnp.ndim(x) == 2
+    m_kernel = getattr(path[0], "key", None) == "manipulator" and jnp.ndim(x) == 2
     return x.T if m_kernel else x
   return jax.tree_util.tree_map_with_path(leaf, tree)
 
 
-def ravel_params(params: Any) -> tuple[jax.Array, Callable[[jax.Array], Any]]:
-  """``ravel_pytree`` of ``params`` in the flat layout of ``flat_params``
-  (``_flat_layout``): the flat vector and the function that views it as the tree."""
-  flat, unravel = ravel_pytree(_flat_layout(params))
-  return flat, lambda v: _flat_layout(unravel(v))
+def _step_tree(params: Any) -> Any:
+  """``params`` with M as its stacked transitions (``emd.stack_transitions``, the
+  contraction zero-padded to ``emd.K_ALIGN``): the form the flat-parameter steps
+  differentiate. Each of M's GEMMs then reads its kernel as it lies in the flat
+  vector, where built per step from ``state_k`` and ``action_k`` the stacking (and
+  XLA's padding of it) was a copy of every kernel in the forward pass and another in
+  the backward pass (BUILD_NOTES.md, session 28). The zero rows stay zero: their
+  gradient is a sum of products with the zero-padded inputs, 0, and so is their
+  update under the stateless rules ``flat_params`` allows."""
+  m = emd.stack_transitions(params["manipulator"], emd.K_ALIGN)
+  return {**params, "manipulator": {emd.PREPARED: m}}
 
 
-def _step_fn(model_config: ModelConfig, train_config: TrainConfig, unravel=None):
-  """One training step on a ``TrainState``; with ``unravel`` (``ravel_params``') on
-  one whose ``params`` is the flat parameter vector."""
+class FlatParams(NamedTuple):
+  """The parameters as one vector (``flat_params``), with its views."""
+
+  vector: jax.Array
+  to_step: Callable[[jax.Array], Any]  # vector -> ``_step_tree`` form, what a step uses
+  from_step: Callable[[Any], jax.Array]  # a tree of that form (e.g. updates) -> vector
+  to_params: Callable[[jax.Array], Any]  # vector -> the parameter tree (``emd.init``'s)
+
+
+def flatten_params(params: Any) -> FlatParams:
+  """``params`` raveled in the flat layout: ``_step_tree``'s form with M's kernels
+  ``[out, in]`` (``_flat_layout``), in ``ravel_pytree`` order."""
+  like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
+                      params["manipulator"])
+  vector, unravel = ravel_pytree(_flat_layout(_step_tree(params)))
+  to_step = lambda v: _flat_layout(unravel(v))
+  from_step = lambda tree: ravel_pytree(_flat_layout(tree))[0]
+
+  def to_params(v):
+    tree = to_step(v)
+    return {**tree, "manipulator": emd.unstack_transitions(tree["manipulator"][emd.PREPARED],
+                                                           like)}
+
+  return FlatParams(vector, to_step, from_step, to_params)
+
+
+def _step_fn(model_config: ModelConfig, train_config: TrainConfig,
+             flat: FlatParams | None = None):
+  """One training step on a ``TrainState``; with ``flat`` (``flatten_params``) on one
+  whose ``params`` is the flat parameter vector."""
   names = losses_lib.loss_names(train_config)
   tx = make_optimizer(train_config)
 
   def step(state: TrainState, batch: Any) -> tuple[TrainState, dict[str, jax.Array]]:
-    params = state.params if unravel is None else unravel(state.params)
+    params = state.params if flat is None else flat.to_step(state.params)
     losses, grads = losses_lib.loss_grads(params, batch, model_config, names,
                                           train_config.merge_pullbacks)
     updates, opt_state = tx.update(grads, state.opt_state, params)
-    if unravel is None:
+    if flat is None:
       new = optax.apply_updates(params, updates)
     else:  # optax.apply_updates' p + u, on the flat vectors (same dtype: float32)
-      new = state.params + ravel_params(updates)[0]
+      new = state.params + flat.from_step(updates)
     return TrainState(state.step + 1, new, opt_state), losses
 
   return step
@@ -165,10 +198,10 @@ def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelC
   if not resolve_flat_params(train_config):
     return body(state, data, _step_fn(model_config, train_config))
   _check_no_param_state(state.opt_state)
-  flat, unravel = ravel_params(state.params)
-  state, out = body(state._replace(params=flat), data,
-                    _step_fn(model_config, train_config, unravel))
-  return state._replace(params=unravel(state.params)), out
+  flat = flatten_params(state.params)
+  state, out = body(state._replace(params=flat.vector), data,
+                    _step_fn(model_config, train_config, flat))
+  return state._replace(params=flat.to_params(state.params)), out
 
 
 def make_train_step(model_config: ModelConfig, train_config: TrainConfig) -> Callable:
@@ -194,7 +227,7 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   (many small sampling ops become a few large ones); the keys, and so the batches,
   are those of sampling inside each step. With ``train_config.flat_params`` (resolved
   for the default backend if "auto") the steps carry the parameters as one flat
-  vector (``ravel_params``), the same numbers with one update instead of one per
+  vector (``flatten_params``), the same numbers with one update instead of one per
   parameter array.
   """
   k_augment = rng.stream(train_config.seed, "augment")
