@@ -29,7 +29,8 @@ FLAG_SETS=${FLAG_SETS:-"default"}
 # TRAIN_TASK="... --compute_dtype=float32,bfloat16". Session 26: the parameters
 # carried as one flat vector (TrainConfig.flat_params; 261 -> 224 launches per step by
 # the deviceless H100 count, after the decoder's phase weights lost 30 more; 206.6
-# with M's kernels stored [out, in] in it, session 27) against the tree
+# with M's kernels stored [out, in] in it, session 27; 192.6 with M's transitions
+# stacked and padded as its GEMMs read them, session 28) against the tree
 # (--flat_params=0); candidate_search "loop" is left out (add it with
 # --candidate_search=all,loop). Eight compiles: TRAIN_RUN_S (default 5 PER_RUN_S; rows
 # print as they finish).
