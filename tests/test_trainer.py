@@ -236,12 +236,13 @@ def test_flat_params_give_the_same_numbers(name, ahead):
 
 
 @pytest.mark.parametrize("every", [True, False])
-def test_flat_layout_stores_m_stacked_padded_out_by_in_and_views_it_back(every):
-  # flatten_params: M's transition k lies in the flat vector as one [out, K] block,
-  # [state_k | action_k | zeros] with K a multiple of emd.K_ALIGN (as the GEMMs read
-  # it), then its bias; E and D as ravel_pytree lays them. The views give the step's
-  # stacked form and the parameter tree back exactly. Without action_every_layer (C0)
-  # M reads the action only at its first transition.
+def test_flat_params_carry_m_stacked_padded_out_by_in_and_view_it_back(every):
+  # flatten_params: M's transition k is carried as one [out, K] block, [state_k |
+  # action_k | zeros] with K a multiple of emd.K_ALIGN (as the GEMMs read it), beside
+  # one vector of everything else (E and D as ravel_pytree lays them, then M's
+  # biases). The views give the step's stacked form and the parameter tree back
+  # exactly. Without action_every_layer (C0) M reads the action only at its first
+  # transition.
   e = _experiment(num_steps=1)
   e = dataclasses.replace(e, model=dataclasses.replace(e.model, action_every_layer=every))
   params = trainer.init_state(e.model, e.train).params
@@ -254,23 +255,27 @@ def test_flat_layout_stores_m_stacked_padded_out_by_in_and_views_it_back(every):
       rows.append(m[f"action_{k}"]["kernel"])
     kernel = np.concatenate(rows)
     assert (k == 0 or every) == (f"action_{k}" in m)
-    pad = -kernel.shape[0] % emd.K_ALIGN
     size = e.model.latent_size
     assert kernel.shape[0] == (size if k == 0 else 2 * size) + (
         e.model.action_size if f"action_{k}" in m else 0)
+    pad = -kernel.shape[0] % emd.K_ALIGN
     kernel = np.concatenate([kernel, np.zeros((pad, kernel.shape[1]), np.float32)])
     transitions.append((kernel, m[f"state_{k}"]["bias"]))
   pieces = [np.ravel(x) for x in jax.tree.leaves(params["decoder"])]
   pieces += [np.ravel(x) for x in jax.tree.leaves(params["encoder"])]
-  pieces += [np.ravel(x) for k, b in transitions for x in (k.T, b)]
-  np.testing.assert_array_equal(flat.vector, np.concatenate(pieces))
-  step = flat.to_step(flat.vector)
+  pieces += [np.ravel(b) for _, b in transitions]
+  vector, kernels = flat.carry
+  np.testing.assert_array_equal(vector, np.concatenate(pieces))
+  assert len(kernels) == len(transitions)
+  for got, (kernel, _) in zip(kernels, transitions):
+    np.testing.assert_array_equal(got, kernel.T)
+  step = flat.to_step(flat.carry)
   assert jax.tree.structure(step) == jax.tree.structure(
       {**params, "manipulator": {emd.PREPARED: tuple(transitions)}})
   jax.tree.map(np.testing.assert_array_equal, step["manipulator"][emd.PREPARED],
                tuple(transitions))
-  np.testing.assert_array_equal(flat.from_step(step), flat.vector)
-  back = flat.to_params(flat.vector)
+  jax.tree.map(np.testing.assert_array_equal, flat.from_step(step), flat.carry)
+  back = flat.to_params(flat.carry)
   assert jax.tree.structure(back) == jax.tree.structure(params)
   jax.tree.map(np.testing.assert_array_equal, back, params)
   # The stacked form is a model parameter form: M computes the same function from it.

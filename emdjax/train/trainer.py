@@ -105,7 +105,7 @@ def _flat_layout(tree: Any) -> Any:
   """``tree`` (``_step_tree``'s form) with M's kernels transposed to ``[out, in]``
   (its own inverse).
 
-  The flat parameter vector stores them so: their weight gradients come out of the
+  The flat-parameter steps carry them so: their weight gradients come out of the
   GEMMs as ``[out, in]``, and stored ``[in, out]`` each was copied by a transposing
   fusion of its own into the update (18 of a C4 step's 224 kernel launches in the
   deviceless H100 compile, BUILD_NOTES.md session 27); stored ``[out, in]`` the update
@@ -120,40 +120,66 @@ def _flat_layout(tree: Any) -> Any:
 def _step_tree(params: Any) -> Any:
   """``params`` with M as its stacked transitions (``emd.stack_transitions``, the
   contraction zero-padded to ``emd.K_ALIGN``): the form the flat-parameter steps
-  differentiate. Each of M's GEMMs then reads its kernel as it lies in the flat
-  vector, where built per step from ``state_k`` and ``action_k`` the stacking (and
-  XLA's padding of it) was a copy of every kernel in the forward pass and another in
-  the backward pass (BUILD_NOTES.md, session 28). The zero rows stay zero: their
-  gradient is a sum of products with the zero-padded inputs, 0, and so is their
-  update under the stateless rules ``flat_params`` allows."""
+  differentiate. Each of M's GEMMs then reads its kernel as it is carried; built per
+  step from ``state_k`` and ``action_k``, the stacking (and XLA's padding of it) was
+  a copy of every kernel in the forward pass and another in the backward pass
+  (BUILD_NOTES.md, session 28). The zero rows stay zero: their gradient is a sum of
+  products with the zero-padded inputs, 0, and so is their update under the
+  stateless rules ``flat_params`` allows."""
   m = emd.stack_transitions(params["manipulator"], emd.K_ALIGN)
   return {**params, "manipulator": {emd.PREPARED: m}}
 
 
 class FlatParams(NamedTuple):
-  """The parameters as one vector (``flat_params``), with its views."""
+  """The parameters as the steps carry them (``flat_params``), with their views.
 
-  vector: jax.Array
-  to_step: Callable[[jax.Array], Any]  # vector -> ``_step_tree`` form, what a step uses
-  from_step: Callable[[Any], jax.Array]  # a tree of that form (e.g. updates) -> vector
-  to_params: Callable[[jax.Array], Any]  # vector -> the parameter tree (``emd.init``'s)
+  ``carry`` is ``(vector, kernels)``: every parameter raveled into one vector except
+  M's stacked kernels, which are carried beside it as ``[out, K]`` arrays
+  (``_flat_layout``). M's GEMMs are library calls that read whole buffers: sliced
+  out of the vector, each kernel was copied in every step (9 copies, 35 MB for C4;
+  the same launch count, BUILD_NOTES.md session 28).
+  """
+
+  carry: tuple[jax.Array, tuple[jax.Array, ...]]
+  to_step: Callable[[Any], Any]  # carry -> ``_step_tree`` form, what a step uses
+  from_step: Callable[[Any], Any]  # a tree of that form (e.g. updates) -> carry form
+  to_params: Callable[[Any], Any]  # carry -> the parameter tree (``emd.init``'s)
+
+
+def _split_kernels(tree: Any) -> tuple[Any, tuple[jax.Array, ...]]:
+  """A ``_step_tree``-form tree as ``(the rest, M's kernels)`` in the carried layout:
+  the rest holds M's biases as a tuple in the kernels' place."""
+  tree = _flat_layout(tree)
+  transitions = tree["manipulator"][emd.PREPARED]
+  rest = {**tree, "manipulator": tuple(bias for _, bias in transitions)}
+  return rest, tuple(kernel for kernel, _ in transitions)
 
 
 def flatten_params(params: Any) -> FlatParams:
-  """``params`` raveled in the flat layout: ``_step_tree``'s form with M's kernels
-  ``[out, in]`` (``_flat_layout``), in ``ravel_pytree`` order."""
+  """``params`` in the carried layout of ``flat_params``: ``_step_tree``'s form with
+  M's kernels ``[out, in]`` (``_flat_layout``) beside the vector of all the rest (in
+  ``ravel_pytree`` order)."""
   like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
                       params["manipulator"])
-  vector, unravel = ravel_pytree(_flat_layout(_step_tree(params)))
-  to_step = lambda v: _flat_layout(unravel(v))
-  from_step = lambda tree: ravel_pytree(_flat_layout(tree))[0]
+  rest, kernels = _split_kernels(_step_tree(params))
+  vector, unravel = ravel_pytree(rest)
 
-  def to_params(v):
-    tree = to_step(v)
+  def to_step(carry):
+    vector, kernels = carry
+    rest = unravel(vector)
+    transitions = tuple(zip(kernels, rest["manipulator"]))
+    return _flat_layout({**rest, "manipulator": {emd.PREPARED: transitions}})
+
+  def from_step(tree):
+    rest, kernels = _split_kernels(tree)
+    return ravel_pytree(rest)[0], kernels
+
+  def to_params(carry):
+    tree = to_step(carry)
     return {**tree, "manipulator": emd.unstack_transitions(tree["manipulator"][emd.PREPARED],
                                                            like)}
 
-  return FlatParams(vector, to_step, from_step, to_params)
+  return FlatParams((vector, kernels), to_step, from_step, to_params)
 
 
 def _step_fn(model_config: ModelConfig, train_config: TrainConfig,
@@ -170,8 +196,8 @@ def _step_fn(model_config: ModelConfig, train_config: TrainConfig,
     updates, opt_state = tx.update(grads, state.opt_state, params)
     if flat is None:
       new = optax.apply_updates(params, updates)
-    else:  # optax.apply_updates' p + u, on the flat vectors (same dtype: float32)
-      new = state.params + flat.from_step(updates)
+    else:  # optax.apply_updates' p + u, on the carried arrays (same dtype: float32)
+      new = jax.tree.map(jnp.add, state.params, flat.from_step(updates))
     return TrainState(state.step + 1, new, opt_state), losses
 
   return step
@@ -199,7 +225,7 @@ def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelC
     return body(state, data, _step_fn(model_config, train_config))
   _check_no_param_state(state.opt_state)
   flat = flatten_params(state.params)
-  state, out = body(state._replace(params=flat.vector), data,
+  state, out = body(state._replace(params=flat.carry), data,
                     _step_fn(model_config, train_config, flat))
   return state._replace(params=flat.to_params(state.params)), out
 
