@@ -185,7 +185,7 @@ def flatten_params(params: Any) -> FlatParams:
 def _step_fn(model_config: ModelConfig, train_config: TrainConfig,
              flat: FlatParams | None = None):
   """One training step on a ``TrainState``; with ``flat`` (``flatten_params``) on one
-  whose ``params`` is the flat parameter vector."""
+  whose ``params`` is ``flat.carry``'s form."""
   names = losses_lib.loss_names(train_config)
   tx = make_optimizer(train_config)
 
@@ -219,7 +219,7 @@ def resolve_flat_params(train_config: TrainConfig) -> bool:
 def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelConfig,
               train_config: TrainConfig) -> tuple[TrainState, Any]:
   """``body(state, data, step) -> (state, out)`` with ``step`` a training step, on the
-  parameter tree or (``flat_params``) on the parameters raveled into one vector for
+  parameter tree or (``flat_params``) on the parameters in ``flatten_params``' carry for
   the whole of ``body`` (``TrainState`` in and out as usual)."""
   if not resolve_flat_params(train_config):
     return body(state, data, _step_fn(model_config, train_config))
@@ -253,8 +253,8 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   (many small sampling ops become a few large ones); the keys, and so the batches,
   are those of sampling inside each step. With ``train_config.flat_params`` (resolved
   for the default backend if "auto") the steps carry the parameters as one flat
-  vector (``flatten_params``), the same numbers with one update instead of one per
-  parameter array.
+  vector beside M's stacked kernels (``flatten_params``), the same numbers with one
+  update per carried array instead of one per parameter array.
   """
   k_augment = rng.stream(train_config.seed, "augment")
   ahead = min(train_config.sample_ahead, num_steps)
