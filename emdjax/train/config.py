@@ -44,8 +44,8 @@ class TrainConfig:
   # its last bit otherwise); compiled for an H100, ~69 fewer kernel launches per C4
   # step than updating 51 parameter arrays one by one (M's transitions stacked and
   # padded as its GEMMs read them, [out, in]: trainer.flatten_params), but 7 % slower
-  # on this CPU (extra copies; BUILD_NOTES.md, sessions 26-28). True, False, or "auto" (False on the CPU, True
-  # elsewhere; AUTO_FLAT_PARAMS).
+  # on this CPU (extra copies; BUILD_NOTES.md, sessions 26-28). True, False, or
+  # "auto" (False on the CPU, True elsewhere; AUTO_FLAT_PARAMS).
   flat_params: bool | str = "auto"
 
   def __post_init__(self):

@@ -101,22 +101,6 @@ def set_learning_rate(state: TrainState, value: float) -> TrainState:
   return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper))
 
 
-def _flat_layout(tree: Any) -> Any:
-  """``tree`` (``_step_tree``'s form) with M's kernels transposed to ``[out, in]``
-  (its own inverse).
-
-  The flat-parameter steps carry them so: their weight gradients come out of the
-  GEMMs as ``[out, in]``, and stored ``[in, out]`` each was copied by a transposing
-  fusion of its own into the update (18 of a C4 step's 224 kernel launches in the
-  deviceless H100 compile, BUILD_NOTES.md session 27); stored ``[out, in]`` the update
-  reads them as they come. Transposes only move numbers.
-  """
-  def leaf(path, x):
-    m_kernel = getattr(path[0], "key", None) == "manipulator" and jnp.ndim(x) == 2
-    return x.T if m_kernel else x
-  return jax.tree_util.tree_map_with_path(leaf, tree)
-
-
 def _step_tree(params: Any) -> Any:
   """``params`` with M as its stacked transitions (``emd.stack_transitions``, the
   contraction zero-padded to ``emd.K_ALIGN``): the form the flat-parameter steps
@@ -135,7 +119,7 @@ class FlatParams(NamedTuple):
 
   ``carry`` is ``(vector, kernels)``: every parameter raveled into one vector except
   M's stacked kernels, which are carried beside it as ``[out, K]`` arrays
-  (``_flat_layout``). M's GEMMs are library calls that read whole buffers: sliced
+  (``_split_kernels``). M's GEMMs are library calls that read whole buffers: sliced
   out of the vector, each kernel was copied in every step (9 copies, 35 MB for C4;
   the same launch count, BUILD_NOTES.md session 28).
   """
@@ -148,16 +132,21 @@ class FlatParams(NamedTuple):
 
 def _split_kernels(tree: Any) -> tuple[Any, tuple[jax.Array, ...]]:
   """A ``_step_tree``-form tree as ``(the rest, M's kernels)`` in the carried layout:
-  the rest holds M's biases as a tuple in the kernels' place."""
-  tree = _flat_layout(tree)
+  the rest holds M's biases as a tuple in the kernels' place; the kernels are
+  transposed to ``[out, K]`` (``to_step`` transposes them back).
+
+  Their weight gradients come out of the GEMMs as ``[out, K]``; carried ``[K, out]``,
+  each was copied by a transposing fusion of its own into the update (18 of a C4
+  step's 224 kernel launches in the deviceless H100 compile, BUILD_NOTES.md session
+  27). Transposes only move numbers."""
   transitions = tree["manipulator"][emd.PREPARED]
   rest = {**tree, "manipulator": tuple(bias for _, bias in transitions)}
-  return rest, tuple(kernel for kernel, _ in transitions)
+  return rest, tuple(kernel.T for kernel, _ in transitions)
 
 
 def flatten_params(params: Any) -> FlatParams:
   """``params`` in the carried layout of ``flat_params``: ``_step_tree``'s form with
-  M's kernels ``[out, in]`` (``_flat_layout``) beside the vector of all the rest (in
+  M's kernels ``[out, in]`` (``_split_kernels``) beside the vector of all the rest (in
   ``ravel_pytree`` order)."""
   like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
                       params["manipulator"])
@@ -167,8 +156,9 @@ def flatten_params(params: Any) -> FlatParams:
   def to_step(carry):
     vector, kernels = carry
     rest = unravel(vector)
-    transitions = tuple(zip(kernels, rest["manipulator"]))
-    return _flat_layout({**rest, "manipulator": {emd.PREPARED: transitions}})
+    biases = rest["manipulator"]
+    transitions = tuple((kernel.T, bias) for kernel, bias in zip(kernels, biases))
+    return {**rest, "manipulator": {emd.PREPARED: transitions}}
 
   def from_step(tree):
     rest, kernels = _split_kernels(tree)
