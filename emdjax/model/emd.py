@@ -147,17 +147,17 @@ class Manipulator(nn.Module):
     cfg = self.config
     size = cfg.latent_size
     num = cfg.m_layers - 1
-    transitions = []
+    m = {}
     for k in range(num):
       width = size if k == num - 1 else 2 * size
       kernel, bias = _DenseParams(width, cfg.m_init, name=f"state_{k}")(
           size if k == 0 else 2 * size)
+      m[f"state_{k}"] = {"kernel": kernel, "bias": bias}
       if _has_action(cfg, k):
         k_act, _ = _DenseParams(width, cfg.action_init, use_bias=False,
                                 name=f"action_{k}")(action.shape[-1])
-        kernel = jnp.concatenate([kernel, k_act], axis=0)
-      transitions.append((kernel, bias))
-    return _m_transitions(transitions, latent, action, cfg)
+        m[f"action_{k}"] = {"kernel": k_act}
+    return _m_transitions(stack_transitions(m), latent, action, cfg)
 
 
 class Model(NamedTuple):
@@ -332,7 +332,8 @@ def stack_transitions(m: Params, align: int = 1) -> tuple[tuple[jax.Array, jax.A
     kernel, bias = m[f"state_{k}"]["kernel"], m[f"state_{k}"]["bias"]
     if f"action_{k}" in m:
       kernel = jnp.concatenate([kernel, m[f"action_{k}"]["kernel"]], axis=0)
-    kernel = jnp.pad(kernel, ((0, -kernel.shape[0] % align), (0, 0)))
+    if kernel.shape[0] % align:
+      kernel = jnp.pad(kernel, ((0, -kernel.shape[0] % align), (0, 0)))
     transitions.append((kernel, bias))
   return tuple(transitions)
 
