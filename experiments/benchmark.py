@@ -245,6 +245,10 @@ _FLAT_PARAMS = flags.DEFINE_list("flat_params", ["auto"], "train/kernels: TrainC
                                  "flat_params values of the rows (1: the steps carry the "
                                  "parameters as one flat vector; 0: as the tree; auto: "
                                  "by the platform, the target's for kernels)")
+_FOLD_BIASES = flags.DEFINE_list("fold_biases", ["1"], "train/kernels: TrainConfig."
+                                  "fold_biases values of the rows (1, the default: M's "
+                                  "biases are rows of its stacked kernels; acts only "
+                                  "with flat_params)")
 _CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: AugmentConfig."
                                       "candidate_search values of the rows (how the "
                                       "failure rows' off-cloth points are found: loop, "
@@ -262,6 +266,13 @@ def _flat_values() -> list[bool | str]:
       raise ValueError(f"--flat_params values must be 0, 1 or auto, got {f!r}")
     values.append("auto" if f == "auto" else f == "1")
   return values
+
+
+def _fold_values() -> list[bool]:
+  """``--fold_biases`` as TrainConfig.fold_biases values."""
+  if any(f not in ("0", "1") for f in _FOLD_BIASES.value):
+    raise ValueError(f"--fold_biases values must be 0 or 1, got {_FOLD_BIASES.value}")
+  return [f == "1" for f in _FOLD_BIASES.value]
 
 
 def _timed(fn, repeats):
@@ -315,16 +326,18 @@ def train_task() -> list[dict]:
       _, times_s = _timed(lambda r, ac=ac: sample(jax.random.fold_in(key, r), split, vc, ac),
                           max(_REPEATS.value, 20))
       sample_ms[s] = 1e3 * float(np.median(times_s))
-    for k, impl, seeds, cd, ahead, merge, search, flat in itertools.product(
+    for k, impl, seeds, cd, ahead, merge, search, flat, fold in itertools.product(
         map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, map(int, _SEEDS.value),
         _COMPUTE_DTYPE.value, map(int, _SAMPLE_AHEAD.value),
         [bool(int(m)) for m in _MERGE_PULLBACKS.value], _CANDIDATE_SEARCH.value,
-        _flat_values()):
+        _flat_values(), _fold_values()):
       ac = augment_configs[search]
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
-                               flat_params=flat)
+                               flat_params=flat, fold_biases=fold)
       flat = trainer.resolve_flat_params(tc)  # the row says what ran
+      if not flat and fold != _fold_values()[0]:
+        continue  # fold_biases acts only with flat_params: the same row again
       sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
       if seeds == 1:
         run = trainer.make_train_steps(mc, tc, sample_fn, k)
@@ -356,7 +369,7 @@ def train_task() -> list[dict]:
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
              "steps_per_call": k, "conv_impl": impl, "compute_dtype": cd, "seeds": seeds,
              "sample_ahead": ahead, "merge_pullbacks": merge,
-             "flat_params": flat,
+             "flat_params": flat, "fold_biases": fold and flat,
              "candidate_search": search, "first_call_s": first,
              "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": _PAPER_STEPS * per_step / 60,
@@ -593,19 +606,21 @@ def kernels_task() -> list[dict]:
         jax.ShapeDtypeStruct((2000, 4, grid * grid, 3), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3, 6), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3), jnp.int32)), sharding)
-    for k, impl, cd, ahead, merge, search, flat in itertools.product(
+    for k, impl, cd, ahead, merge, search, flat, fold in itertools.product(
         map(int, _STEPS_PER_CALL.value), _CONV_IMPL.value, _COMPUTE_DTYPE.value,
         map(int, _SAMPLE_AHEAD.value), [bool(int(m)) for m in _MERGE_PULLBACKS.value],
-        _CANDIDATE_SEARCH.value, _flat_values()):
+        _CANDIDATE_SEARCH.value, _flat_values(), _fold_values()):
       if search == "auto":  # as the target's backend resolves it, not this machine's
         search = data_config.AUTO_CANDIDATE_SEARCH.get(
             "cuda" if sharding else jax.default_backend(), "all")
       if flat == "auto":  # likewise
         flat = trainer.AUTO_FLAT_PARAMS.get("gpu" if sharding else jax.default_backend(), True)
+      if not flat and fold != _fold_values()[0]:
+        continue  # fold_biases acts only with flat_params: the same program again
       ac = data_config.AugmentConfig(batch_size=_BATCH.value, candidate_search=search)
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
-                               flat_params=flat)
+                               flat_params=flat, fold_biases=fold)
       sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
       run = trainer.make_train_steps(mc, tc, sample_fn, k)
       state = hlo.specs(jax.eval_shape(lambda mc=mc, tc=tc: trainer.init_state(mc, tc)),
@@ -613,7 +628,8 @@ def kernels_task() -> list[dict]:
       counts = hlo.count(run.lower(state, split).compile().as_text())
       row("train_steps", counts, counts.total() / k, "step", grid=grid, steps_per_call=k,
           conv_impl=impl, compute_dtype=cd, sample_ahead=ahead, merge_pullbacks=merge,
-          flat_params=flat, candidate_search=search, batch_size=ac.batch_size)
+          flat_params=flat, fold_biases=fold and flat, candidate_search=search,
+          batch_size=ac.batch_size)
   params = hlo.specs(jax.eval_shape(lambda: emd.init(rng.stream(0, "init"), e.model)),
                      sharding)
   voxels = hlo.specs(jax.ShapeDtypeStruct(tuple(e.model.voxel_shape), jnp.float32),

@@ -32,9 +32,11 @@ FLAG_SETS=${FLAG_SETS:-"default"}
 # with M's kernels stored [out, in] in it, session 27; 192.6 with M's transitions
 # stacked and padded as its GEMMs read them, session 28) against the tree
 # (--flat_params=0); candidate_search "loop" is left out (add it with
-# --candidate_search=all,loop). Eight compiles: TRAIN_RUN_S (default 5 PER_RUN_S; rows
-# print as they finish).
-TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2 --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1,0 --candidate_search=all --flat_params=1,0"}
+# --candidate_search=all,loop). Session 29: M's biases folded into its stacked kernels
+# (TrainConfig.fold_biases, the default; 183.7 launches) against kept apart (192.6);
+# it acts only with flat_params, so the tree rows are not repeated. Twelve compiles:
+# TRAIN_RUN_S (default 5 PER_RUN_S; rows print as they finish).
+TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2 --compute_dtype=float32 --sample_ahead=0,200 --merge_pullbacks=1,0 --candidate_search=all --flat_params=1,0 --fold_biases=1,0"}
 TRAIN_RUN_S=${TRAIN_RUN_S:-$((5 * PER_RUN_S))}
 # The paper's search budget and the shorter ones that fit issue 6's 20 ms for a 3-step
 # plan by session 13's H100 fit (3.7 ms + 0.42 ms per iteration at 10 instances, ~0.50

@@ -296,15 +296,20 @@ def test_benchmark_train_task_times_each_sample_ahead_and_merge(tmp_path):
 def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path):
   out = tmp_path / "kernels.json"
   _run("benchmark.py", "--task=kernels", "--target=local", "--grid=5", "--steps_per_call=2",
-       "--conv_impl=gemm", "--sample_ahead=0", "--flat_params=1,0", "--plan_lengths=1",
-       "--grad_mode=reverse", "--plan_check_every=1,3", "--prepare=1,0", f"--out={out}")
+       "--conv_impl=gemm", "--sample_ahead=0", "--flat_params=1,0", "--fold_biases=1,0",
+       "--plan_lengths=1", "--grad_mode=reverse", "--plan_check_every=1,3", "--prepare=1,0",
+       f"--out={out}")
   rows = json.load(open(out))["rows"]
-  assert [(r["program"], r.get("check_every"), r.get("prepare"), r.get("flat_params"))
-          for r in rows] == [
-      ("train_steps", None, None, True), ("train_steps", None, None, False),
-      ("plan", 1, True, None), ("plan", 1, False, None), ("plan", 3, True, None),
-      ("plan", 3, False, None)]
-  train, _, plan1, _, plan3, _ = rows
+  # fold_biases acts only with flat_params: no second tree row.
+  assert [(r["program"], r.get("check_every"), r.get("prepare"), r.get("flat_params"),
+           r.get("fold_biases")) for r in rows] == [
+      ("train_steps", None, None, True, True), ("train_steps", None, None, True, False),
+      ("train_steps", None, None, False, False),
+      ("plan", 1, True, None, None), ("plan", 1, False, None, None),
+      ("plan", 3, True, None, None), ("plan", 3, False, None, None)]
+  train, folded_not, _, plan1, _, plan3, _ = rows
+  # Each of M's bias gradients comes out of its weight-gradient GEMM.
+  assert train["launches_per_step"] < folded_not["launches_per_step"]
   assert train["launches_per_step"] > 10 and train["steps_per_call"] == 2
   assert train["candidate_search"] == "loop"  # "auto", as this CPU backend resolves it
   assert sum(train["by_opcode"].values()) > 0 and train["top_scopes"]

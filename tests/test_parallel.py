@@ -330,7 +330,7 @@ def test_multi_seed_steps_with_flat_params_equal_the_tree():
   mesh = parallel.make_mesh(jax.devices()[:1])
   out = {}
   for flat in (False, True):
-    tc = dataclasses.replace(e.train, learning_rate=1e-3, flat_params=flat)
+    tc = dataclasses.replace(e.train, learning_rate=1e-3, flat_params=flat, fold_biases=False)
     one = trainer.init_state(tiny, tc)
     states, keys = parallel.shard_leading(
         (jax.tree.map(lambda x: jax.numpy.stack([x, x]), one),

@@ -14,6 +14,7 @@ from emdjax import configs
 from emdjax.model import emd
 from emdjax.model.config import ModelConfig
 from emdjax.train import checkpoint, trainer
+from emdjax.train import losses as losses_lib
 
 TINY = ModelConfig(features=(4, 4, 8, 8, 8, 16), voxel_shape=(8, 8, 4), m_layers=3)
 
@@ -208,13 +209,14 @@ def test_sample_ahead_draws_the_same_batches_and_numbers():
 def test_flat_params_give_the_same_numbers(name, ahead):
   # The steps carry one flat parameter vector: the same losses and parameters,
   # returned as the usual tree; bit for bit with the Manhattan rules (sign updates),
-  # to the last bit with C7's SGD (p - lr g may round differently when fused).
+  # to the last bit with C7's SGD (p - lr g may round differently when fused). M's
+  # biases kept apart (fold_biases False; folded: the next test).
   e = _experiment(name, num_steps=7, sample_ahead=ahead)
   state0 = trainer.init_state(e.model, e.train)
   out = {}
   for flat in (False, True):
-    run = trainer.make_train_steps(e.model, dataclasses.replace(e.train, flat_params=flat),
-                                   sheet_sample, 7)
+    tc = dataclasses.replace(e.train, flat_params=flat, fold_biases=False)
+    run = trainer.make_train_steps(e.model, tc, sheet_sample, 7)
     out[flat] = run(jax.tree.map(jnp.copy, state0), SHEET)
   (s0, l0), (s1, l1) = out[False], out[True]
   assert jax.tree.structure(s1) == jax.tree.structure(s0) and int(s1.step) == 7
@@ -235,35 +237,43 @@ def test_flat_params_give_the_same_numbers(name, ahead):
   assert trainer.AUTO_FLAT_PARAMS["cpu"] is False and e.train.flat_params == "auto"
 
 
-@pytest.mark.parametrize("every", [True, False])
-def test_flat_params_carry_m_stacked_padded_out_by_in_and_view_it_back(every):
+@pytest.mark.parametrize("every,fold", [(True, False), (False, False), (True, True),
+                                        (False, True)])
+def test_flat_params_carry_m_stacked_padded_out_by_in_and_view_it_back(every, fold):
   # flatten_params: M's transition k is carried as one [out, K] block, [state_k |
   # action_k | zeros] with K a multiple of emd.K_ALIGN (as the GEMMs read it), beside
   # one vector of everything else (E and D as ravel_pytree lays them, then M's
-  # biases). The views give the step's stacked form and the parameter tree back
-  # exactly. Without action_every_layer (C0) M reads the action only at its first
-  # transition.
+  # biases). With fold_biases the bias is the row after action_k and the vector
+  # holds no M bias. The views give the step's stacked form and the parameter tree
+  # back exactly. Without action_every_layer (C0) M reads the action only at its
+  # first transition.
   e = _experiment(num_steps=1)
   e = dataclasses.replace(e, model=dataclasses.replace(e.model, action_every_layer=every))
   params = trainer.init_state(e.model, e.train).params
   m = params["manipulator"]
-  flat = trainer.flatten_params(params)
+  # Nonzero biases (init gives zeros), so a misplaced row would show.
+  m = {name: {**layer, **({"bias": jnp.linspace(0.1, 0.2, layer["bias"].size)}
+                          if "bias" in layer else {})} for name, layer in m.items()}
+  params = {**params, "manipulator": m}
+  flat = trainer.flatten_params(params, fold)
   transitions = []
   for k in range(e.model.m_layers - 1):
     rows = [m[f"state_{k}"]["kernel"]]
     if f"action_{k}" in m:
       rows.append(m[f"action_{k}"]["kernel"])
+    if fold:
+      rows.append(m[f"state_{k}"]["bias"][None])
     kernel = np.concatenate(rows)
     assert (k == 0 or every) == (f"action_{k}" in m)
     size = e.model.latent_size
     assert kernel.shape[0] == (size if k == 0 else 2 * size) + (
-        e.model.action_size if f"action_{k}" in m else 0)
+        e.model.action_size if f"action_{k}" in m else 0) + fold
     pad = -kernel.shape[0] % emd.K_ALIGN
     kernel = np.concatenate([kernel, np.zeros((pad, kernel.shape[1]), np.float32)])
-    transitions.append((kernel, m[f"state_{k}"]["bias"]))
+    transitions.append((kernel, None if fold else m[f"state_{k}"]["bias"]))
   pieces = [np.ravel(x) for x in jax.tree.leaves(params["decoder"])]
   pieces += [np.ravel(x) for x in jax.tree.leaves(params["encoder"])]
-  pieces += [np.ravel(b) for _, b in transitions]
+  pieces += [np.ravel(b) for _, b in transitions if b is not None]
   vector, kernels = flat.carry
   np.testing.assert_array_equal(vector, np.concatenate(pieces))
   assert len(kernels) == len(transitions)
@@ -283,6 +293,46 @@ def test_flat_params_carry_m_stacked_padded_out_by_in_and_view_it_back(every):
   action = jnp.linspace(-0.5, 0.5, e.model.action_size)
   np.testing.assert_allclose(emd.manipulate(step, latent, action, e.model),
                              emd.manipulate(params, latent, action, e.model), atol=1e-6)
+
+
+def test_fold_biases_gives_the_same_gradients_and_close_training():
+  # M's biases folded into its stacked kernels: each bias gradient is that row of
+  # the kernel's gradient, the same numbers up to float summation order; 7 steps of
+  # C4 on the folded flat carry stay next to the tree's.
+  e = _experiment("C4", num_steps=7)
+  state0 = trainer.init_state(e.model, e.train)
+  params = state0.params
+  m = {name: {**layer, **({"bias": 0.01 * jnp.cos(jnp.arange(layer["bias"].size))}
+                          if "bias" in layer else {})}
+       for name, layer in params["manipulator"].items()}
+  params = {**params, "manipulator": m}
+  batch = sheet_sample(SHEET, jax.random.key(5))
+  names = losses_lib.loss_names(e.train)
+  want_l, want_g = losses_lib.loss_grads(params, batch, e.model, names)
+  flat = trainer.flatten_params(params, fold_biases=True)
+  got_l, got_g = losses_lib.loss_grads(flat.to_step(flat.carry), batch, e.model, names)
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5), got_l, want_l)
+  for got, want in zip(got_g, want_g):
+    got = flat.to_params(flat.from_step(got))
+    scale = max(float(jnp.max(jnp.abs(x))) for x in jax.tree.leaves(want))
+    assert float(jnp.max(jnp.abs(want["manipulator"]["state_1"]["bias"]))) > 0
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * scale),
+                 got, want)
+  out = {}
+  for fold in (False, True):
+    tc = dataclasses.replace(e.train, flat_params=fold, fold_biases=fold)
+    run = trainer.make_train_steps(e.model, tc, sheet_sample, 7)
+    out[fold] = run(jax.tree.map(jnp.copy, state0), SHEET)
+  (s0, l0), (s1, l1) = out[False], out[True]
+  np.testing.assert_allclose(l1["loss_s"], l0["loss_s"], rtol=1e-4)
+  # A Manhattan step moves each number by 0 or +-lr: ties broken otherwise by rounding
+  # may differ by a step or two; most numbers are equal.
+  lr = e.train.learning_rate
+  for a, b in zip(jax.tree.leaves(s1.params), jax.tree.leaves(s0.params)):
+    np.testing.assert_allclose(a, b, rtol=0, atol=2 * 7 * lr)
+  m1, m0 = s1.params["manipulator"], s0.params["manipulator"]
+  assert not np.array_equal(m0["state_1"]["bias"], state0.params["manipulator"]["state_1"]["bias"])
+  assert np.mean(np.asarray(m1["state_1"]["bias"]) == np.asarray(m0["state_1"]["bias"])) > 0.9
 
 
 def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():

@@ -108,13 +108,17 @@ def _m_transitions(transitions, latent: jax.Array, action: jax.Array,
   """M's layers from their stacked ``(kernel, bias)`` pairs: transition ``k``'s kernel
   holds the state rows (``[blue | green]``), then the action rows where it reads the
   action, then zero rows up to its length (``prepare``'s alignment padding), and the
-  input is stacked the same way, so each transition is one matmul."""
+  input is stacked the same way, so each transition is one matmul. A ``None`` bias is
+  folded into the kernel (``stack_transitions(fold_bias=True)``): the row after the
+  action rows, which the stacked input meets with a 1."""
   size = config.latent_size
   blue, green = latent, None
   for k, (kernel, bias) in enumerate(transitions):
     parts = [blue] if green is None else [blue, green]
     if _has_action(config, k):
       parts.append(action.astype(blue.dtype))
+    if bias is None:
+      parts.append(jnp.ones(blue.shape[:-1] + (1,), blue.dtype))
     width = sum(p.shape[-1] for p in parts)
     inputs = jnp.concatenate(parts, axis=-1) if len(parts) > 1 else parts[0]
     if kernel.shape[0] > width:  # prepared: zero rows pad the contraction
@@ -122,7 +126,8 @@ def _m_transitions(transitions, latent: jax.Array, action: jax.Array,
       # operand as it fuses its own padding (9 launches fewer per 3-step iteration).
       inputs = jnp.pad(inputs, [(0, 0)] * (inputs.ndim - 1) + [(0, kernel.shape[0] - width)])
     (inputs, kernel), acc = layers.cast_inputs(config.compute_dtype, inputs, kernel)
-    a = jnp.tanh(jnp.matmul(inputs, kernel, preferred_element_type=acc) + bias)
+    z = jnp.matmul(inputs, kernel, preferred_element_type=acc)
+    a = jnp.tanh(z if bias is None else z + bias)
     blue = blue + a[..., :size] if config.residual else a[..., :size]
     green = a[..., size:]
   return blue
@@ -319,19 +324,29 @@ def prepare(params: Params, config: ModelConfig) -> Params:
   return {**params, "manipulator": {PREPARED: tuple(transitions)}, "decoder": decoder}
 
 
-def stack_transitions(m: Params, align: int = 1) -> tuple[tuple[jax.Array, jax.Array], ...]:
+def stack_transitions(m: Params, align: int = 1, fold_bias: bool = False
+                      ) -> tuple[tuple[jax.Array, jax.Array | None], ...]:
   """M's parameters (``params["manipulator"]``) as one ``(kernel, bias)`` per
   transition, the form ``manipulate`` also takes as ``{PREPARED: transitions}``.
 
   Transition ``k``'s kernel is ``[state_k; action_k]`` (the action rows where it reads
   the action), then zero rows up to a multiple of ``align`` rows; ``bias`` is
-  ``state_k``'s. Kernels keep their dtype. ``unstack_transitions`` inverts it.
+  ``state_k``'s. With ``fold_bias`` the bias is one more row after the action rows
+  (before the zeros) and ``None`` takes its place: the GEMM then adds it (its input
+  has a 1 there), and its gradient is that row of the kernel's. Kernels keep their
+  dtype. ``unstack_transitions`` inverts it.
   """
   transitions = []
   for k in range(sum(name.startswith("state_") for name in m)):
     kernel, bias = m[f"state_{k}"]["kernel"], m[f"state_{k}"]["bias"]
+    rows = [kernel]
     if f"action_{k}" in m:
-      kernel = jnp.concatenate([kernel, m[f"action_{k}"]["kernel"]], axis=0)
+      rows.append(m[f"action_{k}"]["kernel"])
+    if fold_bias:
+      rows.append(bias[None].astype(kernel.dtype))
+      bias = None
+    if len(rows) > 1:
+      kernel = jnp.concatenate(rows, axis=0)
     if kernel.shape[0] % align:
       kernel = jnp.pad(kernel, ((0, -kernel.shape[0] % align), (0, 0)))
     transitions.append((kernel, bias))
@@ -344,9 +359,12 @@ def unstack_transitions(transitions, like: Params) -> Params:
   m = {}
   for k, (kernel, bias) in enumerate(transitions):
     rows = like[f"state_{k}"]["kernel"].shape[0]
+    end = rows + (like[f"action_{k}"]["kernel"].shape[0] if f"action_{k}" in like else 0)
+    if bias is None:  # folded: the row after the action rows
+      bias = kernel[end].astype(like[f"state_{k}"]["bias"].dtype)
     m[f"state_{k}"] = {"kernel": kernel[:rows], "bias": bias}
     if f"action_{k}" in like:
-      m[f"action_{k}"] = {"kernel": kernel[rows:rows + like[f"action_{k}"]["kernel"].shape[0]]}
+      m[f"action_{k}"] = {"kernel": kernel[rows:end]}
   return m
 
 

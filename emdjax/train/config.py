@@ -47,6 +47,15 @@ class TrainConfig:
   # on this CPU (extra copies; BUILD_NOTES.md, sessions 26-28). True, False, or
   # "auto" (False on the CPU, True elsewhere; AUTO_FLAT_PARAMS).
   flat_params: bool | str = "auto"
+  # With flat_params: M's biases carried as one more row of its stacked kernels, met
+  # by a 1 in the stacked input (emd.stack_transitions(fold_bias=True)), so each
+  # bias is added inside its GEMM and its gradient comes out of the weight-gradient
+  # GEMM instead of a reduction of its own (192.6 -> 183.7 launches per C4 step in
+  # the deviceless H100 compile, BUILD_NOTES.md session 29). The same function,
+  # summed in another order: float rounding differs from the tree's (False: bit for
+  # bit the tree's numbers; a resume with the other value is not bit-identical). No
+  # effect without flat_params (so none on the CPU by default).
+  fold_biases: bool = True
 
   def __post_init__(self):
     v.one_of(self, "losses", ("s+c", "s", "s+r"))
@@ -59,3 +68,4 @@ class TrainConfig:
     v.integer_at_least(self, "seed", 0)
     v.integer_at_least(self, "sample_ahead", 0)
     v.one_of(self, "flat_params", (True, False, "auto"))
+    v.one_of(self, "fold_biases", (True, False))

@@ -101,7 +101,7 @@ def set_learning_rate(state: TrainState, value: float) -> TrainState:
   return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper))
 
 
-def _step_tree(params: Any) -> Any:
+def _step_tree(params: Any, fold_biases: bool = False) -> Any:
   """``params`` with M as its stacked transitions (``emd.stack_transitions``, the
   contraction zero-padded to ``emd.K_ALIGN``): the form the flat-parameter steps
   differentiate. Each of M's GEMMs then reads its kernel as it is carried; built per
@@ -109,8 +109,9 @@ def _step_tree(params: Any) -> Any:
   a copy of every kernel in the forward pass and another in the backward pass
   (BUILD_NOTES.md, session 28). The zero rows stay zero: their gradient is a sum of
   products with the zero-padded inputs, 0, and so is their update under the
-  stateless rules ``flat_params`` allows."""
-  m = emd.stack_transitions(params["manipulator"], emd.K_ALIGN)
+  stateless rules ``flat_params`` allows. With ``fold_biases`` (``TrainConfig``) M's
+  biases are rows of those kernels (``emd.stack_transitions(fold_bias=True)``)."""
+  m = emd.stack_transitions(params["manipulator"], emd.K_ALIGN, fold_biases)
   return {**params, "manipulator": {emd.PREPARED: m}}
 
 
@@ -144,13 +145,13 @@ def _split_kernels(tree: Any) -> tuple[Any, tuple[jax.Array, ...]]:
   return rest, tuple(kernel.T for kernel, _ in transitions)
 
 
-def flatten_params(params: Any) -> FlatParams:
+def flatten_params(params: Any, fold_biases: bool = False) -> FlatParams:
   """``params`` in the carried layout of ``flat_params``: ``_step_tree``'s form with
   M's kernels ``[out, in]`` (``_split_kernels``) beside the vector of all the rest (in
-  ``ravel_pytree`` order)."""
+  ``ravel_pytree`` order); with ``fold_biases`` M's biases are rows of its kernels."""
   like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
                       params["manipulator"])
-  rest, kernels = _split_kernels(_step_tree(params))
+  rest, kernels = _split_kernels(_step_tree(params, fold_biases))
   vector, unravel = ravel_pytree(rest)
 
   def to_step(carry):
@@ -214,7 +215,7 @@ def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelC
   if not resolve_flat_params(train_config):
     return body(state, data, _step_fn(model_config, train_config))
   _check_no_param_state(state.opt_state)
-  flat = flatten_params(state.params)
+  flat = flatten_params(state.params, train_config.fold_biases)
   state, out = body(state._replace(params=flat.carry), data,
                     _step_fn(model_config, train_config, flat))
   return state._replace(params=flat.to_params(state.params)), out
