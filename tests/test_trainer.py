@@ -205,6 +205,17 @@ def test_sample_ahead_draws_the_same_batches_and_numbers():
     dataclasses.replace(e.train, sample_ahead=-1)
 
 
+def _seven_steps(e, state0, *variants):
+  """``(state, losses)`` after 7 steps of sheet batches from ``state0`` (copied), once
+  per variant (TrainConfig fields replaced)."""
+  out = []
+  for fields in variants:
+    run = trainer.make_train_steps(e.model, dataclasses.replace(e.train, **fields),
+                                   sheet_sample, 7)
+    out.append(run(jax.tree.map(jnp.copy, state0), SHEET))
+  return out
+
+
 @pytest.mark.parametrize("name,ahead", [("C4", 0), ("C4", 3), ("C6", 0), ("C7", 3)])
 def test_flat_params_give_the_same_numbers(name, ahead):
   # The steps carry one flat parameter vector: the same losses and parameters,
@@ -213,12 +224,8 @@ def test_flat_params_give_the_same_numbers(name, ahead):
   # biases kept apart (fold_biases False; folded: the next test).
   e = _experiment(name, num_steps=7, sample_ahead=ahead)
   state0 = trainer.init_state(e.model, e.train)
-  out = {}
-  for flat in (False, True):
-    tc = dataclasses.replace(e.train, flat_params=flat, fold_biases=False)
-    run = trainer.make_train_steps(e.model, tc, sheet_sample, 7)
-    out[flat] = run(jax.tree.map(jnp.copy, state0), SHEET)
-  (s0, l0), (s1, l1) = out[False], out[True]
+  (s0, l0), (s1, l1) = _seven_steps(e, state0, dict(flat_params=False, fold_biases=False),
+                                    dict(flat_params=True, fold_biases=False))
   assert jax.tree.structure(s1) == jax.tree.structure(s0) and int(s1.step) == 7
   same = (np.testing.assert_array_equal if e.train.optimizer == "manhattan" else
           lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9))
@@ -318,12 +325,8 @@ def test_fold_biases_gives_the_same_gradients_and_close_training():
     assert float(jnp.max(jnp.abs(want["manipulator"]["state_1"]["bias"]))) > 0
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * scale),
                  got, want)
-  out = {}
-  for fold in (False, True):
-    tc = dataclasses.replace(e.train, flat_params=fold, fold_biases=fold)
-    run = trainer.make_train_steps(e.model, tc, sheet_sample, 7)
-    out[fold] = run(jax.tree.map(jnp.copy, state0), SHEET)
-  (s0, l0), (s1, l1) = out[False], out[True]
+  (s0, l0), (s1, l1) = _seven_steps(e, state0, dict(flat_params=False),
+                                    dict(flat_params=True, fold_biases=True))
   np.testing.assert_allclose(l1["loss_s"], l0["loss_s"], rtol=1e-4)
   # A Manhattan step moves each number by 0 or +-lr: ties broken otherwise by rounding
   # may differ by a step or two; most numbers are equal.
