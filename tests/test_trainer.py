@@ -353,12 +353,13 @@ def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():
 
 
 def test_resume_check_allows_the_rounding_only_fields():
-  # conv_impl, merge_pullbacks and flat_params change speed and float rounding, not the
-  # function: a run may resume with the other value; a field that changes the numbers
-  # may not.
+  # conv_impl, merge_pullbacks, flat_params and fold_biases change speed and float
+  # rounding, not the function: a run may resume with the other value; a field that
+  # changes the numbers may not.
   e = configs.experiment("C4")
   stored = trainer.config_dict(e)
-  train = dataclasses.replace(e.train, merge_pullbacks=False, flat_params=False)
+  train = dataclasses.replace(e.train, merge_pullbacks=False, flat_params=False,
+                              fold_biases=False)
   other = dataclasses.replace(e, train=train,
                               model=dataclasses.replace(e.model, conv_impl="xla"))
   trainer.check_resumable(stored, trainer.config_dict(other), "wd")

@@ -53,8 +53,9 @@ RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_cal
 # value is not bit-identical, as one on another platform is not). merge_pullbacks:
 # checkpoints from before the field existed were made with False. flat_params: the
 # same bits for the Manhattan rules on this CPU, last-bit rounding for C7's SGD.
+# fold_biases: M's biases summed inside its GEMMs (float rounding only).
 RESUMABLE_MODEL_FIELDS = ("conv_impl",)
-RESUMABLE_ROUNDING_FIELDS = ("merge_pullbacks", "flat_params")
+RESUMABLE_ROUNDING_FIELDS = ("merge_pullbacks", "flat_params", "fold_biases")
 
 
 class TrainState(NamedTuple):
