@@ -275,6 +275,13 @@ def _fold_values() -> list[bool]:
   return [f == "1" for f in _FOLD_BIASES.value]
 
 
+def _repeats_a_row(flat: bool, fold: bool) -> bool:
+  """Whether a row with resolved ``flat_params`` and this ``fold_biases`` value is the
+  same program as an earlier one: fold_biases acts only with flat_params, so the tree
+  runs once (with the first ``--fold_biases`` value)."""
+  return not flat and fold != _fold_values()[0]
+
+
 def _timed(fn, repeats):
   import jax  # pylint: disable=g-import-not-at-top
   t0 = time.perf_counter()
@@ -336,8 +343,8 @@ def train_task() -> list[dict]:
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
                                flat_params=flat, fold_biases=fold)
       flat = trainer.resolve_flat_params(tc)  # the row says what ran
-      if not flat and fold != _fold_values()[0]:
-        continue  # fold_biases acts only with flat_params: the same row again
+      if _repeats_a_row(flat, fold):
+        continue
       sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
       if seeds == 1:
         run = trainer.make_train_steps(mc, tc, sample_fn, k)
@@ -615,8 +622,8 @@ def kernels_task() -> list[dict]:
             "cuda" if sharding else jax.default_backend(), "all")
       if flat == "auto":  # likewise
         flat = trainer.AUTO_FLAT_PARAMS.get("gpu" if sharding else jax.default_backend(), True)
-      if not flat and fold != _fold_values()[0]:
-        continue  # fold_biases acts only with flat_params: the same program again
+      if _repeats_a_row(flat, fold):
+        continue
       ac = data_config.AugmentConfig(batch_size=_BATCH.value, candidate_search=search)
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
       tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
