@@ -262,7 +262,7 @@ def test_flat_params_carry_m_stacked_padded_out_by_in_and_view_it_back(every, fo
   m = {name: {**layer, **({"bias": jnp.linspace(0.1, 0.2, layer["bias"].size)}
                           if "bias" in layer else {})} for name, layer in m.items()}
   params = {**params, "manipulator": m}
-  flat = trainer.flatten_params(params, fold)
+  flat = trainer.flatten_params(params, fold_biases=fold)
   transitions = []
   for k in range(e.model.m_layers - 1):
     rows = [m[f"state_{k}"]["kernel"]]

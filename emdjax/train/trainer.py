@@ -102,7 +102,7 @@ def set_learning_rate(state: TrainState, value: float) -> TrainState:
   return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper))
 
 
-def _step_tree(params: Any, fold_biases: bool = False) -> Any:
+def _step_tree(params: Any, *, fold_biases: bool) -> Any:
   """``params`` with M as its stacked transitions (``emd.stack_transitions``, the
   contraction zero-padded to ``emd.K_ALIGN``): the form the flat-parameter steps
   differentiate. Each of M's GEMMs then reads its kernel as it is carried; built per
@@ -146,13 +146,15 @@ def _split_kernels(tree: Any) -> tuple[Any, tuple[jax.Array, ...]]:
   return rest, tuple(kernel.T for kernel, _ in transitions)
 
 
-def flatten_params(params: Any, fold_biases: bool = False) -> FlatParams:
+def flatten_params(params: Any, *, fold_biases: bool) -> FlatParams:
   """``params`` in the carried layout of ``flat_params``: ``_step_tree``'s form with
   M's kernels ``[out, in]`` (``_split_kernels``) beside the vector of all the rest (in
-  ``ravel_pytree`` order); with ``fold_biases`` M's biases are rows of its kernels."""
+  ``ravel_pytree`` order); with ``fold_biases`` M's biases are rows of its kernels.
+  ``fold_biases`` has no default: pass ``TrainConfig.fold_biases`` (True by default)
+  to get the layout a training run carries."""
   like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
                       params["manipulator"])
-  rest, kernels = _split_kernels(_step_tree(params, fold_biases))
+  rest, kernels = _split_kernels(_step_tree(params, fold_biases=fold_biases))
   vector, unravel = ravel_pytree(rest)
 
   def to_step(carry):
@@ -216,7 +218,7 @@ def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelC
   if not resolve_flat_params(train_config):
     return body(state, data, _step_fn(model_config, train_config))
   _check_no_param_state(state.opt_state)
-  flat = flatten_params(state.params, train_config.fold_biases)
+  flat = flatten_params(state.params, fold_biases=train_config.fold_biases)
   state, out = body(state._replace(params=flat.carry), data,
                     _step_fn(model_config, train_config, flat))
   return state._replace(params=flat.to_params(state.params)), out
