@@ -14,7 +14,9 @@ GRAD_MODES = ("reverse", "forward")
 
 @dataclasses.dataclass(frozen=True)
 class PlanConfig:
-  """iRprop- search through EM^nD. Defaults: the paper's values."""
+  """iRprop- search through EM^nD. Defaults: the paper's values, except the fields
+  marked "beyond the paper" (``clip_actions`` is on by default: ``False`` gives the
+  paper's unconstrained search)."""
 
   mode: str = "latent"  # "latent" (Figure 4B) or "voxel" (Figure 4A, the paper's *)
   num_instances: int = 10

@@ -53,8 +53,11 @@ class TrainConfig:
   # GEMM instead of a reduction of its own (192.6 -> 183.7 launches per C4 step in
   # the deviceless H100 compile, BUILD_NOTES.md session 29). The same function,
   # summed in another order: float rounding differs from the tree's (False: bit for
-  # bit the tree's numbers; a resume with the other value is not bit-identical). No
-  # effect without flat_params (so none on the CPU by default).
+  # bit the tree's numbers; a resume with the other value is not bit-identical). With
+  # compute_dtype "bfloat16" the folded biases are GEMM operands, so they are also
+  # rounded to bfloat16 in the forward pass (unfolded, the bias is added in float32);
+  # the stored parameters stay float32. No effect without flat_params (so none on
+  # the CPU by default).
   fold_biases: bool = True
 
   def __post_init__(self):
