@@ -2,6 +2,8 @@
 
 ``experiment("C4")`` gives the model, training and voxel configs of one row of the
 paper's Table 3 (C0-C7), and ``"C4-occ"`` the self-occlusion variant of Table 6.
+``"C4-small"`` goes beyond the paper: C4 at reduced width (about a fifth of its
+parameters, 7.6 MB in bfloat16), the size of the pretrained model shipped in the repo.
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ class Experiment:
   plan: PlanConfig  # the planner the paper used for it (latent; voxel for the * rows)
 
 
+# C4-small's encoder maps: half of C4's, latent 224 instead of 512 (3,776,609 parameters).
+SMALL_FEATURES = (16, 16, 32, 64, 128, 224)
+
 _M = ModelConfig()
 _T = TrainConfig()
 _V = VoxelConfig()
@@ -49,6 +54,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("C6", "loss_s & loss_r", _M, _R(_T, losses="s+r"), _V, _R(_P, mode="voxel")),
         Experiment("C7", "SGD", _M, _R(_T, optimizer="sgd", learning_rate=5e-3), _V, _P),
         Experiment("C4-occ", "default, self-occlusion", _M, _T, _R(_V, occlusion=True), _P),
+        Experiment("C4-small", "default at reduced width (beyond the paper)",
+                   _R(_M, features=SMALL_FEATURES), _T, _V, _P),
     ]
 }
 

@@ -35,7 +35,7 @@ def test_ablation_differences():
   assert e["C6"].train.losses == "s+r"
   assert e["C7"].train.optimizer == "sgd" and e["C7"].train.learning_rate == 5e-3
   assert e["C4-occ"].voxel.occlusion
-  assert set(e) == {"C0", "C1", "C2", "C3", "C4", "C5", "C6", "C7", "C4-occ"}
+  assert set(e) == {"C0", "C1", "C2", "C3", "C4", "C5", "C6", "C7", "C4-occ", "C4-small"}
 
 
 def test_configs_hashable_and_frozen():

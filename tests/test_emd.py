@@ -51,7 +51,7 @@ PAPER_COUNTS = {"C0": 8_403_456, "C1": 8_449_536, "C2": 3_170_816, "C3": 8_449_5
                 "C4-occ": 8_449_536}
 
 
-@pytest.mark.parametrize("name", list(configs.EXPERIMENTS))
+@pytest.mark.parametrize("name", [n for n in configs.EXPERIMENTS if n != "C4-small"])
 def test_param_counts_per_configuration(name):
   cfg = configs.experiment(name).model
   params = emd.abstract_params(cfg)
@@ -66,6 +66,20 @@ def test_param_counts_per_configuration(name):
   last = cfg.m_layers - 2
   assert man[f"state_{last}"]["kernel"].shape == (1024, 512)
   assert ("action_1" in man) == cfg.action_every_layer
+
+
+def test_small_configuration_counts():
+  # C4-small (beyond the paper): half of C4's encoder maps, latent 224; counted by hand
+  # from the layer shapes (the formula above is checked against Table 1 for the rest).
+  cfg = configs.experiment("C4-small").model
+  params = emd.abstract_params(cfg)
+  counts = {m: emd.param_count(params[m]) for m in emd.MODULES}
+  assert counts == _expected_counts(cfg)
+  # M: 10 layers, latent 224, hidden 448: 224*448 + 7*448*448 + 448*224, plus biases,
+  # plus 6 action weights into each of the 9 updated layers.
+  man = 224 * 448 + 7 * 448 * 448 + 448 * 224 + 8 * 448 + 224 + 6 * (8 * 448 + 224)
+  assert counts["manipulator"] == man == 1_632_288
+  assert sum(counts.values()) == 3_776_609
 
 
 def test_real_size_shapes():
