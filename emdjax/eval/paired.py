@@ -53,7 +53,7 @@ def compare(a: dict, a_row: str, b: dict, b_row: str) -> list[dict[str, Any]]:
 
   Raises:
     ValueError: naming the problem, for a missing row, tables of other datasets or
-      seeds, rows without per-task errors (tables written before session 11), or
+      seeds, rows without per-task errors, or
       kinds whose task counts differ.
   """
   if a is not b:

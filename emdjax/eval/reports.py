@@ -96,7 +96,7 @@ def make_batch_step(data: str, backend: str, batch_size: int | None = None,
 
   Plans are made on the wrapped voxel view, so by default a grasp point grasps the
   cloth at its periodic image nearest the cloth (``GRASP_PERIOD``, the default
-  viewport; None: as given, the behaviour before session 11).
+  viewport; None: the point as given).
   """
   from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
   sim = backends.make_simulator(sim_config(data), backend, batch_size=batch_size)

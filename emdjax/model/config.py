@@ -15,7 +15,7 @@ COMPUTE_DTYPES = ("float32", "bfloat16")  # ModelConfig.compute_dtype values (la
 class ModelConfig:
   """Encoder / manipulator / decoder architecture. Defaults: the paper's C4.
 
-  Where the paper is silent (see notes/model_notes.md for the measurements):
+  Where the paper is silent (BUILD_NOTES.md, "Model and training", has the measurements):
   z is zero-padded (only x and y are periodic); the decoder up-samples with a
   periodic transposed convolution (``upsample="transpose"``) or by repeating voxels
   before a periodic stride-1 convolution (``"resize"``); its last layer applies

@@ -284,13 +284,13 @@ def prepare(params: Params, config: ModelConfig) -> Params:
   function (up to float summation order) without re-stacking them per call.
 
   M's transition ``k`` multiplies ``[blue | green | action]`` by ``[state_k; action_k]``
-  (one GEMM). Built inside ``manipulate``, that stacking is repeated by every call,
-  and XLA does not hoist it out of a loop: compiled for an H100, the planner's
-  3-step search made two copies of all nine stacked kernels of C4's M in every
-  iteration (a padded one for the forward GEMMs, a concatenated one for the
-  backward): 18 of its 132 kernel launches and ~135 MB of copying per iteration.
+  (one GEMM). Built inside ``manipulate``, that stacking would be repeated by every
+  call, and XLA does not hoist it out of a loop: compiled for an H100, the planner's
+  3-step search would then copy all nine stacked kernels of C4's M twice in every
+  iteration (a padded copy for the forward GEMMs, a concatenated one for the
+  backward): 18 of 132 kernel launches and ~135 MB of copying per iteration.
   With the kernels prepared before the loop it launches 114 and copies none of them
-  (``experiments/benchmark.py --task=kernels``; BUILD_NOTES.md, session 25). The
+  (``experiments/benchmark.py --task=kernels``; BUILD_NOTES.md, "Kernel launches"). The
   stacked kernels' contraction is zero-padded to a multiple of 32 (as XLA's GPU GEMMs
   pad it anyway) and cast to ``config.compute_dtype``.
 

@@ -198,7 +198,7 @@ IMPLS = CONV_IMPLS
 # What "auto" picks per JAX platform, by measurement (experiments/benchmark.py
 # --task=train_parts; BUILD_NOTES.md "Convolutions as GEMMs"): the whole C4 training
 # step took 4.8 s (xla) vs 0.35 s (gemm) on the 2-core CPU and 13.8 ms vs 1.77 ms on
-# one H100 (session 4); unlisted platforms: "xla".
+# one H100 80GB; unlisted platforms: "xla".
 AUTO_IMPL = {"cpu": "gemm", "gpu": "gemm"}
 
 
@@ -312,8 +312,8 @@ def phase_weight(kernel: jax.Array, factors: tuple[int, ...]) -> jax.Array:
 
   Rows are ordered ``[shift z, shift y, shift x, C_in]``, columns ``[px, py, pz, F]``.
   Built by placing the taps, not as an einsum with the 0/1 tables: exactly the same
-  weight, but the einsum, compiled for an H100, took 30 of a C4 training step's 291
-  kernel launches (BUILD_NOTES.md, session 26).
+  weight, but the einsum, compiled for an H100, takes 30 of a C4 training step's 291
+  kernel launches (BUILD_NOTES.md, "Kernel launches").
   """
   c_in, feats = kernel.shape[-2:]
   index = _phase_index(tuple(factors))

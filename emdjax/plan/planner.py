@@ -14,7 +14,7 @@ without improving its best loss (with ``stall_rtol`` > 0, beyond the paper: with
 lowering it by more than that fraction below the loss of its last reset). Each instance keeps the best plan it has evaluated;
 the result is the best of those.
 
-Design decisions (see also notes/plan_notes.md):
+Design decisions (measurements in BUILD_NOTES.md, "Planner"):
 
 - Each instance's best loss starts at ``+inf``, not the paper's 1.0. With tanh
   latents the latent MSE can reach 4, and a start of 1.0 would leave an instance

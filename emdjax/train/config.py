@@ -34,7 +34,7 @@ class TrainConfig:
   # batches; costs this many batches of device memory.
   sample_ahead: int = 0
   # loss_c's pullback through M runs in one vmapped pass with loss_s's (each GEMM of
-  # M's backward once, on two cotangents; False: two passes, as up to session 16).
+  # M's backward once, on two cotangents; False: two passes).
   # Same gradients up to float rounding (so a resume with the other value is not
   # bit-identical).
   merge_pullbacks: bool = True
@@ -44,14 +44,14 @@ class TrainConfig:
   # its last bit otherwise); compiled for an H100, ~69 fewer kernel launches per C4
   # step than updating 51 parameter arrays one by one (M's transitions stacked and
   # padded as its GEMMs read them, [out, in]: trainer.flatten_params), but 7 % slower
-  # on this CPU (extra copies; BUILD_NOTES.md, sessions 26-28). True, False, or
+  # on the 2-core CPU (extra copies; BUILD_NOTES.md, "Speed switches"). True, False, or
   # "auto" (False on the CPU, True elsewhere; AUTO_FLAT_PARAMS).
   flat_params: bool | str = "auto"
   # With flat_params: M's biases carried as one more row of its stacked kernels, met
   # by a 1 in the stacked input (emd.stack_transitions(fold_bias=True)), so each
   # bias is added inside its GEMM and its gradient comes out of the weight-gradient
   # GEMM instead of a reduction of its own (192.6 -> 183.7 launches per C4 step in
-  # the deviceless H100 compile, BUILD_NOTES.md session 29). The same function,
+  # the deviceless H100 compile, BUILD_NOTES.md "Kernel launches"). The same function,
   # summed in another order: float rounding differs from the tree's (False: bit for
   # bit the tree's numbers; a resume with the other value is not bit-identical). With
   # compute_dtype "bfloat16" the folded biases are GEMM operands, so they are also

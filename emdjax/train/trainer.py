@@ -51,8 +51,8 @@ RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_cal
                     "scan_unroll", "sample_ahead")
 # Model and train fields that change speed, not the function (a resume with another
 # value is not bit-identical, as one on another platform is not). merge_pullbacks:
-# checkpoints from before the field existed were made with False. flat_params: the
-# same bits for the Manhattan rules on this CPU, last-bit rounding for C7's SGD.
+# a checkpoint whose config lacks the field was made with False. flat_params: the
+# same bits for the Manhattan rules on the CPU, last-bit rounding for C7's SGD.
 # fold_biases: M's biases summed inside its GEMMs (float rounding only).
 RESUMABLE_MODEL_FIELDS = ("conv_impl",)
 RESUMABLE_ROUNDING_FIELDS = ("merge_pullbacks", "flat_params", "fold_biases")
@@ -106,9 +106,9 @@ def _step_tree(params: Any, *, fold_biases: bool) -> Any:
   """``params`` with M as its stacked transitions (``emd.stack_transitions``, the
   contraction zero-padded to ``emd.K_ALIGN``): the form the flat-parameter steps
   differentiate. Each of M's GEMMs then reads its kernel as it is carried; built per
-  step from ``state_k`` and ``action_k``, the stacking (and XLA's padding of it) was
-  a copy of every kernel in the forward pass and another in the backward pass
-  (BUILD_NOTES.md, session 28). The zero rows stay zero: their gradient is a sum of
+  step from ``state_k`` and ``action_k``, the stacking (and XLA's padding of it) would
+  copy every kernel in the forward pass and again in the backward pass
+  (BUILD_NOTES.md, "Kernel launches"). The zero rows stay zero: their gradient is a sum of
   products with the zero-padded inputs, 0, and so is their update under the
   stateless rules ``flat_params`` allows. With ``fold_biases`` (``TrainConfig``) M's
   biases are rows of those kernels (``emd.stack_transitions(fold_bias=True)``)."""
@@ -122,8 +122,8 @@ class FlatParams(NamedTuple):
   ``carry`` is ``(vector, kernels)``: every parameter raveled into one vector except
   M's stacked kernels, which are carried beside it as ``[out, K]`` arrays
   (``_split_kernels``). M's GEMMs are library calls that read whole buffers: sliced
-  out of the vector, each kernel was copied in every step (9 copies, 35 MB for C4;
-  the same launch count, BUILD_NOTES.md session 28).
+  out of the vector, each kernel would be copied in every step (9 copies, 35 MB for
+  C4, at the same launch count).
   """
 
   carry: tuple[jax.Array, tuple[jax.Array, ...]]
@@ -138,9 +138,9 @@ def _split_kernels(tree: Any) -> tuple[Any, tuple[jax.Array, ...]]:
   transposed to ``[out, K]`` (``to_step`` transposes them back).
 
   Their weight gradients come out of the GEMMs as ``[out, K]``; carried ``[K, out]``,
-  each was copied by a transposing fusion of its own into the update (18 of a C4
-  step's 224 kernel launches in the deviceless H100 compile, BUILD_NOTES.md session
-  27). Transposes only move numbers."""
+  each would be copied by a transposing fusion of its own into the update (18 of a C4
+  step's 224 kernel launches in the deviceless H100 compile, BUILD_NOTES.md "Kernel
+  launches"). Transposes only move numbers."""
   transitions = tree["manipulator"][emd.PREPARED]
   rest = {**tree, "manipulator": tuple(bias for _, bias in transitions)}
   return rest, tuple(kernel.T for kernel, _ in transitions)
@@ -205,7 +205,7 @@ def _check_no_param_state(opt_state: Any) -> None:
 
 def resolve_flat_params(train_config: TrainConfig) -> bool:
   """``train_config.flat_params`` with "auto" resolved for the default JAX backend."""
-  if train_config.flat_params == "auto":  # by measurement, BUILD_NOTES.md session 26
+  if train_config.flat_params == "auto":  # by measurement: BUILD_NOTES.md, "Speed switches"
     return AUTO_FLAT_PARAMS.get(jax.default_backend(), True)
   return bool(train_config.flat_params)
 
