@@ -1,7 +1,7 @@
 """Kernel launches of a compiled XLA program, counted from its HLO text.
 
 At the batch sizes of this project (16 training examples, 10 search instances) a GPU
-step is bound by kernel launches, not by FLOPs (BUILD_NOTES.md, Appendix D): the
+step is bound by kernel launches, not by FLOPs (BUILD_NOTES.md, "Planner"): the
 planner's iteration time on an H100 was ~3.2 us per launch. So the number of
 kernels a jitted step launches is a speed measure that needs no GPU to read:
 ``jax.jit(f).lower(...).compile().as_text()`` lists, per executed computation, the

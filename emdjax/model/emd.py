@@ -140,7 +140,7 @@ class Manipulator(nn.Module):
   ``action_k`` (kernel from the action, no bias), and computes both products as one
   matmul of ``[blue | green | action]`` with the stacked kernels: one GEMM per layer
   instead of two (and one instead of two in the backward pass), which is what bounds
-  the planner's latency (BUILD_NOTES.md, Appendix D). The matmul's operands are in
+  the planner's latency (BUILD_NOTES.md, "Planner"). The matmul's operands are in
   ``config.compute_dtype`` (``layers.cast_inputs``); its output and M's state are
   float32 either way. ``prepare`` stacks the kernels once for many calls.
   """

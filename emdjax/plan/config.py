@@ -55,7 +55,7 @@ class PlanConfig:
   # [D]) or "forward" (forward-mode: the 6 n action tangents ride along the forward
   # pass as extra GEMM rows, so no backward pass; same gradient up to rounding). Both
   # give the same plans; forward does ~3n times the FLOPs of reverse in half the
-  # kernels, a trade for a launch-bound GPU (BUILD_NOTES.md, Appendix D).
+  # kernels, a trade for a launch-bound GPU (BUILD_NOTES.md, "Planner").
   grad_mode: str = "reverse"
   # Closed loop only (Algorithm 2; beyond the paper, which replans from random plans
   # every round): each replanning round starts one search instance from the
