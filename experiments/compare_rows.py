@@ -1,9 +1,9 @@
 r"""Task-by-task comparison of two Table 4 rows (paired differences).
 
   python experiments/compare_rows.py \
-      --a=experiments/results/cpu480_s11/paper/table4.json --a_row=C4 \
-      --b=experiments/results/cpu480_s11/grasp10/table4.json --b_row="C4 +grasp" \
-      --out=experiments/results/cpu480_s11 --stem=paired_grasp
+      --a=experiments/results/cpu/planning_cpu480/paper/table4.json --a_row=C4 \
+      --b=experiments/results/cpu/planning_cpu480/grasp10/table4.json --b_row="C4 +grasp" \
+      --out=experiments/results/cpu/planning_cpu480 --stem=paired_grasp_vs_paper
 
 Both tables must come from ``evaluate_planning.py`` on the same dataset with the same
 seed (then every row scores the same tasks in the same order); ``--b`` defaults to
