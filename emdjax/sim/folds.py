@@ -202,7 +202,11 @@ def make_goals(fold_names: Sequence[str], config: SimConfig,
     todo = [f for f in folds if f.num_steps > t]
     x = np.stack([states[f.name][-1] for f in todo])
     a = np.stack([resolve_step(f.steps[t], xs, config) for f, xs in zip(todo, x)])
-    nxt = step(x, a)
+    try:
+      nxt = step(x, a)
+    except RuntimeError as e:
+      raise RuntimeError(f"fold step {t + 1} of {[f.name for f in todo]}: {e} (a cloth "
+                         f"too coarse for folding onto itself, or unstable physics)") from e
     still = np.nonzero(np.all(nxt == x, axis=(1, 2)))[0]
     if still.size:
       raise RuntimeError(f"fold step {t + 1} grasped no cloth in "
