@@ -175,7 +175,7 @@ def training_wall_s(run_dir: str | os.PathLike, upto_step: int | None = None) ->
 def export(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike = MODELS_DIR, *,
            data: str | os.PathLike, command: str, device: str,
            wall_s: float | None = None, tasks: dict[str, Task] | None = None,
-           task_notes: dict[str, str] | None = None, overwrite: bool = False,
+           task_info: dict[str, dict] | None = None, overwrite: bool = False,
            max_file_bytes: int = MAX_FILE_BYTES,
            max_total_bytes: int = MAX_TOTAL_BYTES) -> pathlib.Path:
   """Writes the validation-best params of a training run as a shipped model.
@@ -190,8 +190,9 @@ def export(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike = M
     device: what it trained on, e.g. ``"gpu: NVIDIA H100 80GB HBM3"``.
     wall_s: training wall time in seconds (default: ``training_wall_s`` of the run's
       log, recorded as such).
-    tasks: planning goals to ship beside it (``tasks.npz``); ``task_notes`` says where
-      each comes from.
+    tasks: planning goals to ship beside it (``tasks.npz``); ``task_info`` adds JSON
+      fields per goal to ``meta.json`` (e.g. ``note``: where it comes from,
+      ``scripted_error``: its scripted actions re-executed, the floor).
     overwrite: replace an existing ``out_dir/name``.
     max_file_bytes, max_total_bytes: the size limits (refused, nothing written, when
       exceeded).
@@ -263,11 +264,12 @@ def export(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike = M
                      "wall_s_source": wall_source, "seed": meta.get("seed"),
                      "versions": meta.get("versions")},
         "tasks": {n: {"steps": int(np.asarray(t.actions).shape[0]),
-                      "note": (task_notes or {}).get(n, "")} for n, t in tasks.items()},
+                      **(task_info or {}).get(n, {})} for n, t in tasks.items()},
         "files": {f: {"sha256": sha256(tmp / f), "bytes": sizes[f], "module": module_of.get(f)}
                   for f in names},
     }
-    (tmp / META).write_text(json.dumps(record, indent=1, sort_keys=True, default=str))
+    # Insertion order kept: the goals' order is the order they are planned and shown in.
+    (tmp / META).write_text(json.dumps(record, indent=1, default=str))
     total = sum(p.stat().st_size for p in tmp.iterdir())
     if total > max_total_bytes:
       raise ValueError(f"the model's files take {total} bytes, over the {max_total_bytes}-"

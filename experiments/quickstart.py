@@ -1,14 +1,27 @@
-r"""The main job, small: generate cloth data, train a small EM*D net, plan, score.
+r"""The main job: the shipped model folds cloth; or, small, data -> train -> plan.
 
-  ./scripts/quickstart.sh            # = python experiments/quickstart.py
+  ./scripts/quickstart.sh                 # = python experiments/quickstart.py
+  ./scripts/quickstart.sh --from_scratch  # the small end-to-end job
 
-On the CPU in about 10 minutes (2 cores): a small dataset from the C MuJoCo cloth,
-a small-width C4 model trained for a few hundred batches with the paper's Manhattan
-rule, then closed-loop planning of test tasks executed in the simulator, printed
-next to the do-nothing and dataset-action baselines, and figures (predictions, plans,
-a GIF of one executed plan, training curves). Everything lands under ``--out`` (default outputs/quickstart); a
-rerun resumes the dataset and the training run found there. It is a smoke-scale run:
-for the paper's numbers use the launchers with their defaults on a GPU.
+By default the pretrained model shipped with the package (``--model``, a reduced-width
+C4 in bfloat16, ``emdjax.pretrained``) plans the goals shipped beside it: the common
+folds of ``emdjax.sim.folds`` (in half along x and y, both diagonals, a quarter fold,
+a three-step fold) and two tasks of its dataset's test split, each from its start
+state, closed loop (Algorithm 2), executed in C MuJoCo with the dataset's SimConfig.
+It prints the binary error to each goal beside doing nothing and the goal's own
+actions re-executed, and writes ``folds_table.md``, ``folds_planned.png`` (start,
+goal, prediction, executed per goal), ``folds_3d.png`` and ``plan_<--gif>.gif`` (the
+executed plan of one fold, moving) under ``--out``; earlier outputs are refused unless
+``--overwrite``.
+
+``--from_scratch``, on the CPU in about 10 minutes (2 cores): a small dataset from the
+C MuJoCo cloth, a small-width C4 model trained for a few hundred batches with the
+paper's Manhattan rule, then closed-loop planning of test tasks executed in the
+simulator, printed next to the do-nothing and dataset-action baselines, and figures
+(predictions, plans, a GIF of one executed plan, training curves). Everything lands
+under ``--out`` (default outputs/quickstart); a rerun resumes the dataset and the
+training run found there. It is a smoke-scale run: for the paper's numbers use the
+launchers with their defaults on a GPU.
 """
 
 from __future__ import annotations
@@ -40,6 +53,23 @@ _FEATURES = flags.DEFINE_list("features", ["8", "8", "16", "16", "32", "64"],
 _LR = flags.DEFINE_float("learning_rate", 1e-3, "Manhattan step (the paper's 5e-5 is for "
                          "1.25 M batches; a few hundred need larger steps).")
 _TASKS = flags.DEFINE_integer("tasks", 2, "Planning tasks per subsequence type.")
+_FROM_SCRATCH = flags.DEFINE_bool(
+    "from_scratch", False, "Run the small end-to-end job instead: generate data, train a "
+    "small model, plan (--grid, --sequences, --steps, --features, --learning_rate, "
+    "--tasks).")
+_MODEL = flags.DEFINE_string("model", "C4-small", "The shipped model (emdjax/pretrained_models).")
+_MODELS_DIR = flags.DEFINE_string("models_dir", None, "Root of shipped models (default: "
+                                  "the package's).")
+_PLANNER = flags.DEFINE_string("planner", "latent", "Planner: latent, voxel, cem, random "
+                               "or plan_auto.")
+_BUDGET = flags.DEFINE_string("plan_budget", None, "iRprop- budget INSTANCESxITERATIONS "
+                              "(default: the model's, the paper's 10x100).")
+_GIF = flags.DEFINE_string("gif", "quarter", "The goal whose executed plan becomes a GIF.")
+_OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace the outputs of an earlier run "
+                               "with the shipped model.")
+_RESCRIPT = flags.DEFINE_bool("execute_scripted", False, "Re-execute each goal's own actions "
+                              "here (the floor) instead of reading the floor measured when "
+                              "the model was exported.")
 
 
 def _experiment(steps: int, features, lr: float, seed: int):
@@ -51,9 +81,114 @@ def _experiment(steps: int, features, lr: float, seed: int):
   return dataclasses.replace(e, model=model, train=train)
 
 
+_PRETRAINED_OUTPUTS = ("folds_table.md", "folds_table.csv", "folds_report.json",
+                       "folds_planned.png", "folds_3d.png")
+
+
+def _print_table(header, rows) -> None:
+  widths = [max(len(str(c)) for c in col) for col in zip(header, *rows)]
+  for r in [header, *rows]:
+    print("      " + "  ".join(str(c).rjust(w) if k else str(c).ljust(w)
+                               for k, (c, w) in enumerate(zip(r, widths))), flush=True)
+
+
+def _one_world(recording, world: int):
+  """One world of a ``backends.Recording`` (a batch of one)."""
+  return recording._replace(frames=recording.frames[:, world:world + 1],
+                            **{f: getattr(recording, f)[world:world + 1]
+                               for f in ("pinned", "move_steps", "actions", "grasped")})
+
+
+def _pretrained():
+  """The default job: the shipped model plans the common folds and its dataset tasks,
+  closed loop in C MuJoCo; a table, pictures and a GIF."""
+  from absl import app  # pylint: disable=g-import-not-at-top
+  from emdjax import pretrained  # pylint: disable=g-import-not-at-top
+  from emdjax.eval import fold_planning, tables  # pylint: disable=g-import-not-at-top
+  from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top
+  from emdjax.sim import backends, manipulation  # pylint: disable=g-import-not-at-top
+  t_start = time.perf_counter()
+  out = os.path.abspath(_OUT.value)
+  try:  # Refusals, before any work.
+    meta = pretrained.load_meta(_MODEL.value, _MODELS_DIR.value)
+    fold_planning.check_planners([_PLANNER.value])
+    if _BUDGET.value is not None:
+      plan_config.parse_budget(_BUDGET.value)
+    goals = {n: fold_planning.Goal(*t)
+             for n, t in pretrained.load_tasks(_MODEL.value, _MODELS_DIR.value).items()}
+    if not goals:
+      raise ValueError(f"the shipped model {_MODEL.value!r} has no goals (tasks.npz)")
+    if _GIF.value not in goals:
+      raise ValueError(f"--gif={_GIF.value!r} is not a shipped goal; goals: {', '.join(goals)}")
+    outputs = [os.path.join(out, f) for f in _PRETRAINED_OUTPUTS + (f"plan_{_GIF.value}.gif",)]
+    if not _OVERWRITE.value:
+      tables.refuse_existing(outputs)
+  except (ValueError, OSError, pretrained.PretrainedFileError) as e:
+    raise app.UsageError(str(e)) from e
+  os.makedirs(out, exist_ok=True)
+  exp, params = pretrained.load(_MODEL.value, _MODELS_DIR.value)
+  sim_config = pretrained.sim_config(meta)
+  pc = exp.plan if _BUDGET.value is None else plan_config.with_budget(exp.plan, _BUDGET.value)
+  print(f"[1/3] loaded the shipped {_MODEL.value} ({meta['params']['count']:,} parameters, "
+        f"trained {meta['training']['steps']:,} steps on {meta['dataset']['name']}, "
+        f"{meta['training']['device']})", flush=True)
+  print(f"[2/3] planning {len(goals)} goals closed loop ({fold_planning.LABELS[_PLANNER.value]}"
+        f" planner), executed in C MuJoCo ({sim_config.grid}x{sim_config.grid} cloth); binary "
+        f"error to the goal, lower is better:", flush=True)
+  floors = {n: t["scripted_error"] for n, t in meta["tasks"].items() if "scripted_error" in t}
+  # The planned steps are recorded (every third animation frame: 8 per second) for the GIF.
+  simulator = backends.make_simulator(sim_config, "cpu")
+  recorder = backends.RecordingSimulator(simulator,
+                                         every=3 * manipulation.steps_per_frame(sim_config))
+  period = 2 * exp.voxel.half_extent
+  results = fold_planning.evaluate(
+      emd.make_model(exp.model), params, exp.voxel, pc, goals,
+      backends.make_batch_step_fn(recorder, strict=False, grasp_period=period),
+      _PLANNER.value, fold_planning.seed_key(_SEED.value),
+      scripted_step=backends.make_batch_step_fn(simulator, strict=False, grasp_period=period),
+      scripted=None if _RESCRIPT.value else floors)
+  header, rows = fold_planning.table({_PLANNER.value: results})
+  header = ["goal", "steps", "do nothing", "scripted", "planned", "planned / nothing"] + \
+      header[6:]
+  _print_table(header, rows)
+  scripted_note = ("'scripted': the goal's own actions re-executed in C MuJoCo (the floor), " +
+                   ("here." if _RESCRIPT.value or not floors else
+                    "when the model was exported (--execute_scripted: here)."))
+  print(f"      {scripted_note}", flush=True)
+  prov = tables.provenance([_SEED.value], extra={
+      "model": f"shipped {_MODEL.value} (step {meta['params']['step']})",
+      "dataset": meta["dataset"]["name"], "simulator": "cpu (C MuJoCo)"})
+  tables.write(out, "folds_table", f"Closed-loop planning of the shipped {_MODEL.value}: "
+               "binary error of the executed plan vs the goal", header, rows, prov,
+               notes=[scripted_note], overwrite=True)
+  print(f"      ({time.perf_counter() - t_start:.0f} s)", flush=True)
+  print(f"[3/3] pictures (start, goal, prediction, executed) and the GIF of {_GIF.value}",
+        flush=True)
+  fold_planning.goal_rows(os.path.join(out, "folds_planned.png"), goals, results, exp.voxel)
+  fold_planning.cloth_pictures(os.path.join(out, "folds_3d.png"), goals[_GIF.value],
+                               results[_GIF.value], _GIF.value)
+  shown = results[_GIF.value]
+  recorded = [_one_world(recorder.recorded[c], row) for c, row in shown.calls]
+  frames, held, step_index = render.executed_trajectory(recorded)
+  render.cloth_video(os.path.join(out, f"plan_{_GIF.value}.gif"), frames,
+                     [f"{_GIF.value}: planned step {t + 1} of {len(recorded)}"
+                      for t in step_index], held, fps=8)
+  report = {"model": _MODEL.value, "planner": _PLANNER.value, "seed": _SEED.value,
+            "goals": {g: {"steps": r.steps, "error": r.error, "do_nothing": r.nothing,
+                          "scripted": r.scripted, "executed_steps": r.executed_steps,
+                          "actions": r.actions.tolist()} for g, r in results.items()},
+            "seconds": time.perf_counter() - t_start}
+  with open(os.path.join(out, "folds_report.json"), "w") as f:
+    json.dump(report, f, indent=1)
+  print(f"done in {time.perf_counter() - t_start:.0f} s. Outputs in {out}: folds_table.md, "
+        f"folds_planned.png, folds_3d.png, plan_{_GIF.value}.gif, folds_report.json", flush=True)
+
+
 def main(argv):
   del argv
   logging.set_verbosity(logging.ERROR)  # orbax logs every checkpoint step at INFO
+  if not _FROM_SCRATCH.value:
+    return _pretrained()
   t_start = time.perf_counter()
   out = os.path.abspath(_OUT.value)
   os.makedirs(out, exist_ok=True)
@@ -100,10 +235,10 @@ def main(argv):
 
   # 4. Closed-loop planning in the simulator.
   # Plans are made on the wrapped voxel view: grasps reach the cloth at their nearest
-  # periodic image (reports.make_batch_step's default, BUILD_NOTES "Session 11").
+  # periodic image (reports.make_batch_step's default).
   # The simulator records the motion (every second animation frame) for one video.
   recorder = backends.RecordingSimulator(backends.make_simulator(sim_config, "cpu"),
-                                         every=2 * manipulation.steps_per_frame(sim_config))
+                                         every=3 * manipulation.steps_per_frame(sim_config))
   batch_step = backends.make_batch_step_fn(recorder, strict=False,
                                           grasp_period=2 * exp.voxel.half_extent)
   all_tasks = tasks_lib.planning_tasks(test, kinds=((1, 0), (1, 1), (2, 0)),

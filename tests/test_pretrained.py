@@ -1,4 +1,5 @@
-"""emdjax.pretrained: export a run in bfloat16, load it back checked."""
+"""emdjax.pretrained: export a run in bfloat16, load it back checked; the quickstart's
+default job on a model exported from a tiny run."""
 
 import dataclasses
 import json
@@ -15,7 +16,8 @@ from emdjax.data import config as data_config
 from emdjax.model.config import ModelConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY_GRID = 5
+# A cloth fine enough to fold onto itself, small enough to simulate in moments.
+TINY_SIM = configs.SimConfig(grid=9, size=0.6)
 
 
 def _launch(script, *args, check=True):
@@ -34,9 +36,9 @@ def tiny(tmp_path_factory):
   from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
   root = tmp_path_factory.mktemp("pretrained")
   data = str(root / "data")
-  generate.generate(data, configs.SimConfig(grid=TINY_GRID),
-                    configs.GenerateConfig(num_train=4, num_test=4, num_val=2, chunk_size=10),
-                    progress=False)
+  generate.generate(data, TINY_SIM,
+                    configs.GenerateConfig(num_train=4, num_test=4, num_val=2, chunk_size=10,
+                                           max_displacement=0.6), progress=False)
   e = configs.experiment("C4")
   shape = (8, 8, 4)
   e = dataclasses.replace(
@@ -72,9 +74,9 @@ def test_bfloat16_bits_round_trip():
 def test_round_trip(tiny, tmp_path):
   from emdjax.eval import runs  # pylint: disable=g-import-not-at-top
   data, run, _ = tiny
-  goal = pretrained.Task(np.zeros((25, 3), np.float32), np.ones((25, 3), np.float32),
+  goal = pretrained.Task(np.zeros((81, 3), np.float32), np.ones((81, 3), np.float32),
                          np.full((2, 6), 0.5, np.float32))
-  path = _export(tiny, tmp_path, tasks={"g": goal}, task_notes={"g": "a test goal"})
+  path = _export(tiny, tmp_path, tasks={"g": goal}, task_info={"g": {"note": "a test goal"}})
   assert path == tmp_path / "tiny"
   exp_run, params_run, meta_run = runs.load_run(run)
   exp, params = pretrained.load("tiny", tmp_path)
@@ -94,7 +96,7 @@ def test_round_trip(tiny, tmp_path):
   assert meta["training"]["wall_s"] > 0
   assert meta["dataset"]["sha256"] == pretrained.dataset_hash(data)
   assert meta["dataset"]["name"] == "data"
-  assert configs.SimConfig.from_dict(meta["sim_config"]) == configs.SimConfig(grid=TINY_GRID)
+  assert configs.SimConfig.from_dict(meta["sim_config"]) == TINY_SIM
   assert meta["voxel_config"]["shape"] == [8, 8, 4]
   assert set(meta["files"]) == {"encoder.npz", "manipulator.npz", "decoder.npz", "tasks.npz"}
   for name, info in meta["files"].items():
@@ -172,3 +174,47 @@ def test_shipped_models_fit_the_limits_and_their_hashes():
     sizes = [p.stat().st_size for p in (root / name).iterdir()]
     assert max(sizes) <= pretrained.MAX_FILE_BYTES and sum(sizes) <= pretrained.MAX_TOTAL_BYTES
     assert meta["training"]["command"] and meta["training"]["device"]
+
+
+def test_quickstart_names_a_missing_model(tmp_path):
+  proc = _launch("quickstart.py", f"--models_dir={tmp_path}", "--model=nothing_here",
+                 f"--out={tmp_path / 'out'}", check=False)
+  assert proc.returncode != 0
+  assert "missing" in proc.stderr and "nothing_here/meta.json" in proc.stderr
+  assert "export_pretrained.py" in proc.stderr
+  assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_export_launcher_then_quickstart(tiny, tmp_path):
+  data, run, _ = tiny
+  models = tmp_path / "models"
+  args = [f"--run={run}", f"--data={data}", f"--out={models}", "--name=tiny",
+          "--train_command=python experiments/train.py --tiny", "--train_device=cpu: test"]
+  out = _launch("export_pretrained.py", *args).stdout
+  assert "wrote" in out and "dataset_1-0" in out and "thirds_half" in out
+  refused = _launch("export_pretrained.py", *args, check=False)
+  assert refused.returncode != 0 and "--overwrite" in refused.stderr
+  meta = json.loads((models / "tiny" / "meta.json").read_text())
+  assert list(meta["tasks"]) == ["half_x", "half_y", "diagonal", "antidiagonal", "quarter",
+                                 "thirds_half", "dataset_1-0", "dataset_2-0"]
+  qs = tmp_path / "qs"
+  flags = [f"--models_dir={models}", "--model=tiny", f"--out={qs}", "--plan_budget=2x3",
+           "--gif=half_x"]
+  out = _launch("quickstart.py", *flags).stdout
+  for goal in meta["tasks"]:
+    assert goal in out
+  assert "do nothing" in out and "scripted" in out and "planned" in out
+  for f in ("folds_table.md", "folds_table.csv", "folds_planned.png", "folds_3d.png",
+            "plan_half_x.gif", "folds_report.json"):
+    assert (qs / f).stat().st_size > 100, f
+  report = json.loads((qs / "folds_report.json").read_text())
+  assert set(report["goals"]) == set(meta["tasks"])
+  for g in report["goals"].values():
+    assert 0.0 <= g["error"] <= 1.0 and 0.0 <= g["do_nothing"] <= 1.0
+  # The scripted folds re-executed reach their goals (up to the simulator's noise).
+  for name in ("half_x", "diagonal", "quarter"):
+    assert report["goals"][name]["scripted"] < 0.5 * report["goals"][name]["do_nothing"]
+  assert (qs / "folds_table.md").read_text().startswith("# Closed-loop planning")
+  again = _launch("quickstart.py", *flags, check=False)
+  assert again.returncode != 0 and "--overwrite" in again.stderr

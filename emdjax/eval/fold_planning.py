@@ -357,7 +357,8 @@ def goal_rows(path: str, goals: dict[str, Goal], results: dict[str, GoalResult],
               voxel_config: data_config.VoxelConfig) -> str:
   """One row per goal, top-down voxel views: the start (with the first executed
   action), the goal, the net's prediction of the first plan's outcome, and the
-  executed outcome (with its binary error)."""
+  executed outcome (with its binary error); the last three rolled so that the goal
+  is centred."""
   from emdjax.eval import figures  # pylint: disable=g-import-not-at-top
   import matplotlib.pyplot as plt  # pylint: disable=g-import-not-at-top
   score_config = dataclasses.replace(voxel_config, occlusion=False)
@@ -368,8 +369,14 @@ def goal_rows(path: str, goals: dict[str, Goal], results: dict[str, GoalResult],
     g, r = goals[name], results[name]
     start, goal = (np.asarray(planning.observe_batch(jnp.asarray(x)[None], score_config))[0]
                    for x in (g.start, g.goal))
-    panels = [(start, "start"), (goal, f"goal: {name}"), (r.predicted, "predicted"),
-              (r.achieved, f"executed {r.error:.4f}")]
+    # Goal, prediction and outcome share the goal's frame: rolled (the view is periodic)
+    # so that the goal is centred, as the paper's Figure 6D centres its folds.
+    centre = np.mean(np.asarray(g.goal)[:, :2], axis=0)
+    shift = [-int(np.floor((c + h) / (2 * h) * s)) + s // 2
+             for c, s in zip(centre, voxel_config.shape[:2])]
+    roll = lambda v: np.roll(np.asarray(v), shift, axis=(0, 1))
+    panels = [(start, "start"), (roll(goal), f"goal: {name} (centred)"),
+              (roll(r.predicted), "predicted"), (roll(r.achieved), f"executed {r.error:.4f}")]
     for j, (v, title) in enumerate(panels):
       ax = axes[i, j]
       ax.imshow(figures.topdown(v), origin="lower", extent=(-h, h, -h, h), cmap="viridis",
