@@ -2,7 +2,7 @@
 # The full-scale run on one GPU machine, against a wall-clock deadline:
 #   1. generate the default dataset (2,900 sequences) with the MJX warp backend, and
 #      pack a float16 copy of it in files of <= 15 MiB (to bring it home),
-#   2. train C4 until the deadline leaves only the evaluation time (clean stop:
+#   2. train CONFIG (default C4) until the deadline leaves only the evaluation time (clean stop:
 #      validated and checkpointed, resumable); its best checkpoint goes to export/ckpt,
 #   3. Table 3 (prediction), Tables 4/5 (closed-loop planning executed in MJX, plan
 #      times), then, while time is left, the planner comparison, the region goal, the
@@ -16,7 +16,9 @@
 # C MuJoCo and carried as .gpudata/data.tgz.* (or packed, as .gpudata/packed/):
 # complete, it is used as is (the generator checks that its parameters match and
 # returns); evaluation still executes plans in MJX warp.
-# GEN_LIMIT_S caps MJX generation (a measurement of its speed, issue 3); with
+# CONFIG names the configuration to train (default C4). PLANNING=0 stops after the
+# checkpoint's export (set EVAL_RESERVE_S to Table 3's time, ~90 s).
+# GEN_LIMIT_S caps MJX generation (a measurement of its speed); with
 # FALLBACK=1 the carried .gpudata dataset is kept apart in $WORK/fallback/data, and a
 # generation cut off by the cap leaves training and evaluation to it (logged).
 # A Warp kernel cache carried as .warpcache/warp_cache.tgz.* (scripts/warp_aot.py builds
@@ -30,6 +32,7 @@ DEADLINE_S=${DEADLINE_S:-1400}
 EVAL_RESERVE_S=${EVAL_RESERVE_S:-330}
 BATCH=${BATCH:-512}
 PER_KIND=${PER_KIND:-30}
+CONFIG=${CONFIG:-C4}
 start=$(date +%s)
 deadline=$((start + DEADLINE_S))
 mkdir -p "$WORK/results" "$WORK/export"
@@ -125,14 +128,14 @@ choice=$(cat "$WORK/train_choice" 2>/dev/null)
 [ -n "$choice" ] && log "training settings from the benchmark: $choice"
 budget=$(( $(left) - EVAL_RESERVE_S ))
 [ $budget -lt 60 ] && budget=60
-log "train C4 for ${budget}s${TRAIN_XLA_FLAGS:+ (XLA_FLAGS=$TRAIN_XLA_FLAGS)}"
+log "train $CONFIG for ${budget}s${TRAIN_XLA_FLAGS:+ (XLA_FLAGS=$TRAIN_XLA_FLAGS)}"
 # Training, Table 3 and the validation-best checkpoint's export (float32 orbax, in files
 # of <= 15 MiB under $WORK/export/ckpt; at home:
 #   cat ckpt/C4_best.tgz.* | tar xzf - -C runs/C4   (then load_run("runs/C4") works)
 # are the one-call training script's stages, with the pipeline's intervals.
 # TRAIN_XLA_FLAGS: XLA flags for training only (e.g. command buffers a flag sweep found
 # faster); generation and evaluation keep the environment's.
-DATA="$DATA" WORK="$WORK" DEST="$WORK/export" CONFIG=C4 TRAIN_S="$budget" \
+DATA="$DATA" WORK="$WORK" DEST="$WORK/export" CONFIG="$CONFIG" TRAIN_S="$budget" \
   EVAL_SPLITS=test,train EVAL_EVERY=2500 CKPT_EVERY=2500 LOG_EVERY=500 RESULTS_TGZ=0 \
   TRAIN_FLAGS="$choice ${TRAIN_FLAGS:-}" bash scripts/gpu_train_packed.sh \
   > "$WORK/results/train_stage.log" 2>&1
@@ -140,29 +143,34 @@ log "train and evaluate prediction rc=$? $(grep -E 'train rc|evaluate prediction
   "$WORK/results/steps.log" 2>/dev/null | cut -c1-300 | tr '\n' ' ')"
 log "checkpoint exported: $(du -sh "$WORK/export/ckpt" 2>/dev/null | cut -f1)"
 
+if [ "${PLANNING:-1}" = 0 ]; then
+  # PLANNING=0: the planning tables are left to another machine (e.g. C MuJoCo on a
+  # CPU, from the exported checkpoint); training gets their reserve.
+  log "planning stages skipped (PLANNING=0)"; log "done"; touch "$WORK/DONE"; exit 0
+fi
 log "evaluate planning ($PER_KIND per kind, executed in MJX warp)"
-python3 experiments/evaluate_planning.py --data="$DATA" --runs="$WORK/runs/C4" \
+python3 experiments/evaluate_planning.py --data="$DATA" --runs="$WORK/runs/$CONFIG" \
    --planners=latent,voxel --splits=test --per_kind="$PER_KIND" --backend=mjx \
    --batch_size="$PER_KIND" --out="$WORK/results" > "$WORK/results/eval_planning.log" 2>&1
 log "evaluate planning rc=$?"
 
 if [ -f experiments/compare_planners.py ] && [ "$(left)" -gt 150 ]; then
   log "compare planners"
-  python3 experiments/compare_planners.py --data="$DATA" --runs="$WORK/runs/C4" \
+  python3 experiments/compare_planners.py --data="$DATA" --runs="$WORK/runs/$CONFIG" \
      --per_kind="$PER_KIND" --backend=mjx --batch_size="$PER_KIND" --out="$WORK/results" \
      > "$WORK/results/compare_planners.log" 2>&1
   log "compare planners rc=$?"
 fi
 if [ -f experiments/region_goal.py ] && [ "$(left)" -gt 60 ]; then
   log "region goal"
-  python3 experiments/region_goal.py --data="$DATA" --runs="$WORK/runs/C4" \
+  python3 experiments/region_goal.py --data="$DATA" --runs="$WORK/runs/$CONFIG" \
      --backend=mjx --batch_size=1 --steps=1 --out="$WORK/results/region_goal" \
      > "$WORK/results/region_goal.log" 2>&1
   log "region goal rc=$?"
 fi
 if [ "$(left)" -gt 90 ]; then
   log "evaluate planning with the grasp-on-cloth cost (weight ${GRASP_W:-10})"
-  python3 experiments/evaluate_planning.py --data="$DATA" --runs="$WORK/runs/C4" \
+  python3 experiments/evaluate_planning.py --data="$DATA" --runs="$WORK/runs/$CONFIG" \
      --planners=latent --splits=test --per_kind="$PER_KIND" --backend=mjx \
      --batch_size="$PER_KIND" --baselines=nothing --time_plans=0 --figures=2 \
      --grasp_on_cloth="${GRASP_W:-10}" --stem=table4_grasp --out="$WORK/results" \
@@ -171,7 +179,7 @@ if [ "$(left)" -gt 90 ]; then
 fi
 if [ -f experiments/search_budget.py ] && [ "$(left)" -gt 120 ]; then
   log "search budget (plan quality vs iRprop- instances x iterations, GPU latency)"
-  python3 experiments/search_budget.py --data="$DATA" --run="$WORK/runs/C4" \
+  python3 experiments/search_budget.py --data="$DATA" --run="$WORK/runs/$CONFIG" \
      --budgets=10x100,10x40,40x30,40x40 --kinds=1-0,2-0,3-0 --per_kind="$PER_KIND" \
      --time_plans=10 --out="$WORK/results" > "$WORK/results/search_budget.log" 2>&1
   log "search budget rc=$?"

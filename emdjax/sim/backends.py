@@ -279,8 +279,8 @@ class RecordingSimulator:
 # (EPA_HORIZON) is not: EPA gives up on that one collision pair for that step and
 # returns no contact (``collision_gjk._epa`` -> ``epa_phase`` returns FLOAT_MAX and 0
 # contacts), and growing buffers cannot help, since the horizon is a constant of
-# MuJoCo Warp. The H100 dataset run of session 5 saw it in the first 512 worlds and
-# died growing the contact buffers for it. Such worlds are counted
+# MuJoCo Warp (a full-size H100 dataset run met it in its first 512 worlds; growing
+# the contact buffers for it ran out of memory). Such worlds are counted
 # (``epa_horizon_worlds``) and kept; the solver's iteration-limit bits (1 << 9,
 # 1 << 10) are not recorded at all.
 _BUFFER_OVERFLOW_BITS = (1 << 9) - 1
@@ -311,15 +311,13 @@ class MjxSimulator:
   Contact buffers: ``naconmax`` counts contacts over all worlds and ``njmax``
   constraint rows per world; overflow corrupts the step, so every batch checks
   ``Data.overflow`` and flags the affected worlds (``SimResult.overflow``) and, with
-  ``raise_on_overflow``, raises. FACTS.md measured about 1.7 V contacts and 6.5 V
-  rows per world (V vertices) for a single lifted corner of a 41 x 41 cloth; the
-  first full dataset run on an H100 (21 x 21, 725 worlds) overflowed the broadphase
-  at 2.5 V contacts per world once folded, multi-layer states appeared; the second
-  (session 4) overflowed 6 V with a broadphase demand of 6.3 V per world (2,795 for
-  V = 441) in the first manipulation of 725 worlds, while 512 random manipulations
-  from the flat state peaked at 3.3 V. So the default is 10 V contacts (1.6x the
-  highest demand measured) and 8 V rows (measured peak: 4.2 V); BUILD_NOTES.md,
-  "GPU run". Overflow bit 8 (EPA_HORIZON, a dropped contact, not a full buffer) keeps
+  ``raise_on_overflow``, raises. Measured demand (BUILD_NOTES.md, "The GPU path"):
+  about 1.7 V contacts and 6.5 V rows per world (V vertices) for a single lifted
+  corner of a 41 x 41 cloth; on the 21 x 21 cloth folded, multi-layer states needed
+  a broadphase of up to 6.3 V contacts per world (2,795 for V = 441) in the first
+  manipulation of 725 worlds on an H100, while 512 random manipulations from the flat
+  state peaked at 3.3 V. So the default is 10 V contacts (1.6x the highest demand
+  measured) and 8 V rows (measured peak: 4.2 V). Overflow bit 8 (EPA_HORIZON, a dropped contact, not a full buffer) keeps
   the world and is only counted (``epa_horizon_worlds``, ``last_epa_horizon``).
 
   Growing buffers (``grow_on_overflow``, default on): every step records the peak
@@ -814,7 +812,7 @@ def is_out_of_memory(error: BaseException) -> bool:
   allocate")."""
   text = f"{type(error).__name__}: {error}".lower()
   # Warp's allocator raises "Failed to allocate N bytes on device" (its "out of
-  # memory" goes to stderr only; H100, session 5).
+  # memory" goes to stderr only; seen on an H100).
   return ("out of memory" in text or "resource_exhausted" in text or
           "failed to allocate" in text or "oom" in text.split())
 

@@ -71,6 +71,8 @@ def build_model(config: SimConfig) -> mujoco.MjModel:
   if model.nq != 3 * v or model.nv != 3 * v:
     raise ValueError(f"cloth model has nq={model.nq}, nv={model.nv}; expected 3 * "
                      f"{v} (one body with three slide joints per vertex)")
+  # flexcomp has no attribute for its vertex joints' damping; set it on the model.
+  model.dof_damping[:] = config.velocity_damping * config.mass / v
   return model
 
 

@@ -7,6 +7,12 @@ import dataclasses
 from emdjax import _validate as v
 
 
+# SimConfig fields that a recorded config (a dataset's meta.json) may not name, and the
+# value such a record stands for: the cloth before the field existed had no velocity
+# damping, whatever today's default is.
+_ABSENT_MEANS = {"velocity_damping": 0.0}
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
   """A square flexcomp cloth on a plane, and the paper's manipulation schedule.
@@ -15,7 +21,7 @@ class SimConfig:
   ours (MuJoCo differs from Blender) and were tuned by measurement: see BUILD_NOTES.md.
   """
 
-  grid: int = 21  # vertices per side (the paper's mesh has 81); chosen by measurement, sim_notes.md
+  grid: int = 21  # vertices per side (the paper's mesh has 81); BUILD_NOTES.md, "Cloth physics"
   size: float = 1.4  # cloth side length, metres
   rest_height: float = 0.03  # z of the flat cloth
   # Motion schedule (paper, Data Generation).
@@ -35,7 +41,11 @@ class SimConfig:
   young: float = 1e5
   poisson: float = 0.0
   thickness: float = 1e-3
-  damping: float = 0.0
+  damping: float = 0.0  # flex elasticity damping (stiffness-proportional), seconds
+  # Linear drag on every vertex, 1/s: each vertex's slide joints get damping
+  # ``velocity_damping * mass / V`` (N s/m), so a free vertex's speed decays as
+  # ``exp(-velocity_damping * t)`` (Blender's "velocity damping" plays this part).
+  velocity_damping: float = 0.0
   radius: float = 0.005  # collision radius of the flex, metres
   friction: float = 1.0
   solver_iterations: int = 20
@@ -51,7 +61,7 @@ class SimConfig:
   # Divergence checks.
   max_abs_coord: float = 10.0  # metres; beyond this a state counts as diverged
   # m/s; max vertex speed allowed after settling: a blow-up detector above the end
-  # speeds of both backends (BUILD_NOTES.md, session 6), not a settling criterion.
+  # speeds of both backends (BUILD_NOTES.md, "Cloth physics"), not a settling criterion.
   rest_speed: float = 1.0
 
   def __post_init__(self):
@@ -59,7 +69,8 @@ class SimConfig:
     v.positive(self, "size", "frame_dt", "lift_height", "speed", "pick_radius",
                "timestep", "mass", "young", "thickness", "radius", "max_abs_coord",
                "rest_speed")
-    v.non_negative(self, "rest_height", "damping", "friction", "poisson", "margin")
+    v.non_negative(self, "rest_height", "damping", "velocity_damping", "friction", "poisson",
+                   "margin")
     v.positive(self, "tolerance", "contact_timeconst")
     v.one_of(self, "solver", ("CG", "Newton"))
     v.one_of(self, "integrator", ("discrete", "Euler", "RK4"))
@@ -108,6 +119,8 @@ class SimConfig:
     unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
     if unknown:
       raise ValueError(f"unknown SimConfig fields {unknown} (written by another version?)")
+    # Fields a dataset's record may lack, with the value that record means.
+    d = {**_ABSENT_MEANS, **d}
     return cls(**{k: tuple(x) if isinstance(x, list) else x for k, x in d.items()})
 
   @property

@@ -44,7 +44,7 @@ from emdjax.sim import sharded
 from emdjax.sim.config import GenerateConfig, SimConfig
 
 
-class _Draws:
+class Draws:
   """The random numbers of a set of sequences: ``[n, L]`` each."""
 
   def __init__(self, gen: np.random.Generator, n: int, config: GenerateConfig):
@@ -54,7 +54,7 @@ class _Draws:
     d = config.max_displacement
     self.displacement = gen.uniform(-d, d, size=(n, l, 2))
 
-  def replace_row(self, i: int, other: "_Draws", first_step: int = 0) -> None:
+  def replace_row(self, i: int, other: "Draws", first_step: int = 0) -> None:
     """Row ``i``'s numbers of manipulations ``first_step..`` from ``other``'s row 0."""
     j = first_step
     self.two_hand[i, j:], self.pick[i, j:], self.displacement[i, j:] = (
@@ -103,7 +103,7 @@ def outline_mask(vertices: np.ndarray, grid: int, width: float) -> np.ndarray:
   return count > 0
 
 
-def _actions(states: np.ndarray, draws: _Draws, rows: np.ndarray, step: int,
+def draw_actions(states: np.ndarray, draws: Draws, rows: np.ndarray, step: int,
              sim_config: SimConfig, gen_config: GenerateConfig):
   """Actions ``[n, 6]`` and hands ``[n]`` of ``step`` for sequences ``rows``."""
   n = len(rows)
@@ -329,7 +329,7 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, r
   """
   l = g.length
   sizes = [writer.chunk_slice(c).stop - writer.chunk_slice(c).start for c in chunks]
-  draws = [_Draws(rng.numpy_rng(g.seed, "data", c), s, g) for c, s in zip(chunks, sizes)]
+  draws = [Draws(rng.numpy_rng(g.seed, "data", c), s, g) for c, s in zip(chunks, sizes)]
   owner = np.concatenate([np.full(s, k) for k, s in enumerate(sizes)])  # pool row -> chunk
   local = np.concatenate([np.arange(s) for s in sizes])
   total = len(owner)
@@ -357,7 +357,7 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, r
     # Sequences of one chunk share a draw table; map pool rows to (chunk, local).
     for kk, j in {(int(owner[r]), int(step[r])) for r in rows}:
       sel = (owner[rows] == kk) & (step[rows] == j)
-      a[sel], h[sel] = _actions(cur[rows[sel]], draws[kk], local[rows[sel]], j, sim_config, g)
+      a[sel], h[sel] = draw_actions(cur[rows[sel]], draws[kk], local[rows[sel]], j, sim_config, g)
     acts[rows, step[rows]] = a
     hands[rows, step[rows]] = h
     return [(int(r), cur[r], a[i]) for i, r in enumerate(rows)]
@@ -374,7 +374,7 @@ def _generate_pool(writer, chunks, simulator, flat, sim_config, g, batch_size, r
           f"SimConfig is unstable (try a smaller timestep or more solver iterations; "
           f"for 'not_at_rest', more settle_frames or a larger rest_speed). Rejections "
           f"so far by reason: {seen}")
-    new = _Draws(rng.numpy_rng(g.seed, "data", chunks[kk], int(i), int(attempts[row])), 1, g)
+    new = Draws(rng.numpy_rng(g.seed, "data", chunks[kk], int(i), int(attempts[row])), 1, g)
     if g.redraw == "manipulation" and fails_here[row] < g.step_redraws:
       draws[kk].replace_row(i, new, first_step=int(step[row]))
     else:  # a new sequence from the flat cloth

@@ -1,0 +1,147 @@
+r"""Repeatability and cloth behaviour of candidate simulator settings (C MuJoCo).
+
+  python experiments/cloth_study.py --tasks=60 --sequences=10 \
+      --setting=damping=0,velocity_damping=0 --setting=default \
+      --setting=damping=0.01 --out=experiments/results/cpu --stem=cloth_study
+
+Each ``--setting`` is ``default`` (today's ``SimConfig``) or comma-separated
+``field=value`` overrides of it. For each: the outcome spread of the second step of
+``--tasks`` random two-step tasks under a ``--eps`` m perturbation of its start, the
+rerun floor of a ``--sequences``-sequence dataset generated with it, a scripted half
+fold (covered voxel columns and top layer, after the normal settle and after
+``--extra_settle_s`` more), a corner lifted and dropped (fall time, landing point
+against the first setting's), and world-steps/s (``emdjax/eval/cloth_study.py``).
+Writes ``<stem>.md`` / ``.csv`` (command, device, versions first) and ``<stem>.json``.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import multiprocessing
+import os
+
+import numpy as np
+from absl import flags
+
+from emdjax import _cli
+from emdjax.eval import cloth_study, tables
+from emdjax.sim.config import SimConfig
+
+_SETTINGS = flags.DEFINE_multi_string(
+    "setting", ["default"], "'default' or comma-separated SimConfig field=value overrides.")
+_TASKS = flags.DEFINE_integer("tasks", 60, "Random two-step tasks for the spread.")
+_SEQUENCES = flags.DEFINE_integer("sequences", 10, "Sequences of the rerun-floor dataset "
+                                  "(0: skip the rerun floor).")
+_EPS = flags.DEFINE_float("eps", 1e-7, "Perturbation of the start, metres (std).")
+_EXTRA = flags.DEFINE_float("extra_settle_s", 5.0, "Extra settling of the half fold, s.")
+_SEED = flags.DEFINE_integer("seed", 0, "Seed of the random tasks.")
+_OUT = flags.DEFINE_string("out", "experiments/results/cpu", "Output directory.")
+_STEM = flags.DEFINE_string("stem", "cloth_study", "File name stem.")
+_OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing files.")
+_WORKERS = flags.DEFINE_integer("workers", 1, "Settings studied side by side, each in "
+                                "its own process on cores / workers threads.")
+
+
+def parse_setting(text: str) -> SimConfig:
+  """``"default"`` or ``"damping=0.01,velocity_damping=2"`` -> a validated SimConfig."""
+  if text.strip() == "default":
+    return SimConfig()
+  fields = {f.name: f for f in dataclasses.fields(SimConfig)}
+  overrides = {}
+  for part in text.split(","):
+    name, sep, value = part.partition("=")
+    name = name.strip()
+    if not sep or name not in fields:
+      raise ValueError(f"a setting is 'default' or field=value pairs of SimConfig "
+                       f"({', '.join(fields)}); got {part!r} in {text!r}")
+    kind = type(getattr(SimConfig(), name))
+    try:
+      overrides[name] = ({"true": True, "false": False}[value.strip().lower()]
+                         if kind is bool else kind(value))
+    except (KeyError, ValueError) as err:
+      raise ValueError(f"{name}={value!r} is not a {kind.__name__}") from err
+  return SimConfig(**overrides)
+
+
+def label(config: SimConfig) -> str:
+  """The fields of ``config`` that differ from the defaults, or 'default'."""
+  return ", ".join(f"{k}={v!r}" for k, v in _overrides(config).items()) or "default"
+
+
+def _checks():
+  for s in _SETTINGS.value:
+    _cli.check(parse_setting, s)
+  _cli.at_least(1, tasks=_TASKS.value, workers=_WORKERS.value)
+  _cli.at_least(0, sequences=_SEQUENCES.value)
+  if not _EPS.value > 0 or not _EXTRA.value >= 0:
+    _cli.refuse("--eps must be > 0 and --extra_settle_s >= 0")
+  _cli.new_tables(_OUT.value, [_STEM.value], _OVERWRITE.value)
+
+
+def main(argv):
+  del argv
+  configs_ = [parse_setting(s) for s in _SETTINGS.value]
+  header = ["setting", "spread binary", "spread max", "spread RMS (cm)", "rerun floor binary",
+            "first step vs flat", "half fold columns", "top layer", "+settle columns",
+            "+settle top", "fall (s)", "landing vs first (cm)", "world-steps/s"]
+  workers = min(_WORKERS.value, len(configs_))
+  nthread = max(1, (os.cpu_count() or 1) // workers)
+  args = (_TASKS.value, _SEQUENCES.value, _SEED.value, _EPS.value, _EXTRA.value, nthread)
+  with concurrent.futures.ProcessPoolExecutor(
+      workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    futures = [pool.submit(cloth_study.study, c, *args) for c in configs_]
+    studied = [f.result() for f in futures]
+  rows, results, ref = [], {}, None
+  for config, r in zip(configs_, studied):
+    name = label(config)
+    results[name] = {"config": dataclasses.asdict(config), **r}
+    corner = np.asarray(r["folds"]["drop"]["corner_m"])
+    ref = corner if ref is None else ref
+    s, f = r["spread"], r["folds"]
+    rows.append([name, s["binary"]["mean"], s["binary"]["max"], 100 * s["vertex_rms_m"],
+                 r["rerun"]["binary_error"]["mean"] if "rerun" in r else "-",
+                 s["first_step_change"], f["half_fold"]["columns"], f["half_fold"]["top_layer"],
+                 f["half_fold_settled"]["columns"], f["half_fold_settled"]["top_layer"],
+                 f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref)), 2),
+                 round(s["world_steps_per_s"], 1)])
+    print(rows[-1], flush=True)
+  first = label(configs_[0])
+  chosen = cloth_study.choose(results, first)
+  flat = results[first]["folds"]["flat"]
+  prov = tables.provenance([_SEED.value], extra={"backend": "cpu", "tasks": _TASKS.value,
+                                                 "eps_m": _EPS.value})
+  notes = [f"Spread: second step of {_TASKS.value} random two-step tasks (the generator's "
+           f"action distribution, seed {_SEED.value}) from the first step's outcome, as it is "
+           f"and with every vertex moved by N(0, {_EPS.value:g}^2) m; binary voxel error "
+           "between the two outcomes (mean, max) and vertex RMS.",
+           f"Rerun floor: {_SEQUENCES.value} sequences generated with the setting (float32 "
+           "storage), each transition simulated again from its stored start.",
+           f"Half fold: both -x corners moved one cloth side in +x; flat cloth: "
+           f"{flat['columns']} columns, top layer {flat['top_layer']}; +settle: "
+           f"{_EXTRA.value:g} s more. Drop: corner 0 lifted to the lift height and let go.",
+           "world-steps/s: the spread's simulations on this machine (shared cores make it "
+           "a rough number).",
+           f"Chosen by `cloth_study.choose` (folds flat, falls like the first setting, at most "
+           f"{cloth_study.MAX_COST}x its cost per manipulation; of those the smallest spread): "
+           f"**{chosen}**."]
+  paths = tables.write(_OUT.value, _STEM.value, "Cloth settings: repeatability and behaviour",
+                       header, rows, prov, notes, _OVERWRITE.value)
+  paths.append(tables.write_json(f"{_OUT.value}/{_STEM.value}.json",
+                                 {"results": results, "chosen": chosen,
+                                  "command": prov.command, "device": prov.device},
+                                 _OVERWRITE.value))
+  print("wrote", *map(str, paths))
+  # One line a script can read: the chosen setting as generate_data.py flags.
+  print("CHOSEN_FLAGS:", " ".join(f"--{k}={v}" for k, v in _overrides(
+      parse_setting(_SETTINGS.value[[label(c) for c in configs_].index(chosen)])).items()))
+
+
+def _overrides(config: SimConfig) -> dict:
+  base = SimConfig()
+  return {f.name: getattr(config, f.name) for f in dataclasses.fields(SimConfig)
+          if getattr(config, f.name) != getattr(base, f.name)}
+
+
+if __name__ == "__main__":
+  _cli.run(main, _checks)
