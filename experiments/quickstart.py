@@ -26,6 +26,7 @@ launchers with their defaults on a GPU.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import os
@@ -136,17 +137,34 @@ def _pretrained():
         f" planner), executed in C MuJoCo ({sim_config.grid}x{sim_config.grid} cloth); binary "
         f"error to the goal, lower is better:", flush=True)
   floors = {n: t["scripted_error"] for n, t in meta["tasks"].items() if "scripted_error" in t}
-  # The planned steps are recorded (every third animation frame: 8 per second) for the GIF.
-  simulator = backends.make_simulator(sim_config, "cpu")
-  recorder = backends.RecordingSimulator(simulator,
-                                         every=3 * manipulation.steps_per_frame(sim_config))
+  model = emd.make_model(exp.model)
   period = 2 * exp.voxel.half_extent
-  results = fold_planning.evaluate(
-      emd.make_model(exp.model), params, exp.voxel, pc, goals,
-      backends.make_batch_step_fn(recorder, strict=False, grasp_period=period),
-      _PLANNER.value, fold_planning.seed_key(_SEED.value),
-      scripted_step=backends.make_batch_step_fn(simulator, strict=False, grasp_period=period),
-      scripted=None if _RESCRIPT.value else floors)
+  # Goals of each plan length run in their own thread with their own simulator (one
+  # evaluate call each, the same numbers as one call for all): a simulator with a single
+  # world leaves a core idle, which another length's planning or simulation then uses.
+  lengths = {len(g.actions) for g in goals.values()}
+  groups = ([goals] if _PLANNER.value == "plan_auto" else
+            [{k: g for k, g in goals.items() if len(g.actions) == n} for n in sorted(lengths)])
+  pad = max(len(group) for group in groups)
+
+  def run(group):
+    simulator = backends.make_simulator(sim_config, "cpu")
+    # The planned steps are recorded (every third animation frame: 8 per second) for the GIF.
+    recorder = backends.RecordingSimulator(simulator,
+                                           every=3 * manipulation.steps_per_frame(sim_config))
+    return recorder, fold_planning.evaluate(
+        model, params, exp.voxel, pc, group,
+        backends.make_batch_step_fn(recorder, strict=False, grasp_period=period),
+        _PLANNER.value, fold_planning.seed_key(_SEED.value),
+        scripted_step=backends.make_batch_step_fn(simulator, strict=False, grasp_period=period),
+        scripted=None if _RESCRIPT.value else floors,
+        pad_to=pad)
+
+  with concurrent.futures.ThreadPoolExecutor(len(groups)) as pool:
+    done = list(pool.map(run, groups))
+  merged = {k: r for _, res in done for k, r in res.items()}
+  results = {k: merged[k] for k in goals}
+  recorder = next(rec for rec, res in done if _GIF.value in res)
   header, rows = fold_planning.table({_PLANNER.value: results})
   header = ["goal", "steps", "do nothing", "scripted", "planned", "planned / nothing"] + \
       header[6:]

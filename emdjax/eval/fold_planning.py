@@ -201,8 +201,8 @@ def evaluate(model, params, voxel_config: data_config.VoxelConfig,
              plan_config: plan_config_lib.PlanConfig, goals: dict[str, Goal], batch_step,
              planner_name: str, key: jax.Array, *, max_steps: int | None = None,
              sampling_config: plan_config_lib.SamplingConfig | None = None,
-             scripted_step=None, scripted: dict[str, float] | None = None
-             ) -> dict[str, GoalResult]:
+             scripted_step=None, scripted: dict[str, float] | None = None,
+             pad_to: int = 1) -> dict[str, GoalResult]:
   """Plans every goal closed loop with one planner and scores it beside the baselines.
 
   Args:
@@ -223,6 +223,8 @@ def evaluate(model, params, voxel_config: data_config.VoxelConfig,
       recording ``batch_step``, pass another step here to keep its recordings aligned.
     scripted: known floors ``{name: error}`` (``scripted_errors`` measured before, e.g.
       shipped with a model); the goals not in it are re-executed.
+    pad_to: the planner's batch is at least this (goals of one length share one
+      program per length with other ``evaluate`` calls padded alike).
 
   Returns:
     ``{name: GoalResult}`` in the order of ``goals``.
@@ -248,7 +250,7 @@ def evaluate(model, params, voxel_config: data_config.VoxelConfig,
     groups = [(n_max, list(goals))]
   else:
     groups = [(n, [k for k in goals if lengths[k] == n]) for n in sorted(set(lengths.values()))]
-  batch = max(len(names) for _, names in groups)
+  batch = max([pad_to] + [len(names) for _, names in groups])
   out: dict[str, GoalResult] = {}
   for n, names in groups:
     tasks = _stack([goals[k] for k in names], scripted=planner_name != "plan_auto")
