@@ -229,7 +229,8 @@ def export(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike = M
   wall_source = "given"
   if wall_s is None:
     wall_s = training_wall_s(run_dir, steps)
-    wall_source = "metrics.jsonl: logged steps / steps_per_s (excludes validation)"
+    wall_source = ("metrics.jsonl: logged steps / steps_per_s (excludes validation)"
+                   if wall_s is not None else "unknown (no metrics.jsonl, none given)")
   files: list[tuple[str, str, dict]] = []
   for module, leaves in modules.items():
     files += [(f, module, g) for f, g in _shards(module, leaves, max_file_bytes)]
