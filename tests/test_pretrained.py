@@ -218,3 +218,5 @@ def test_export_launcher_then_quickstart(tiny, tmp_path):
   assert (qs / "folds_table.md").read_text().startswith("# Closed-loop planning")
   again = _launch("quickstart.py", *flags, check=False)
   assert again.returncode != 0 and "--overwrite" in again.stderr
+  bad = _launch("quickstart.py", *flags, "--goals=half_x,half_z", check=False)
+  assert bad.returncode != 0 and "unknown ['half_z']; shipped goals: half_x" in bad.stderr
