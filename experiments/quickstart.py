@@ -65,8 +65,8 @@ _PLANNER = flags.DEFINE_string("planner", "latent", "Planner: latent, voxel, cem
                                "or plan_auto.")
 _BUDGET = flags.DEFINE_string("plan_budget", None, "iRprop- budget INSTANCESxITERATIONS "
                               "(default: the model's, the paper's 10x100).")
-_GIF = flags.DEFINE_string("gif", "quarter", "The goal whose executed plan becomes a GIF.")
 _GOALS = flags.DEFINE_list("goals", None, "Shipped goals to plan (default: all).")
+_GIF = flags.DEFINE_string("gif", "quarter", "The goal whose executed plan becomes a GIF.")
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace the outputs of an earlier run "
                                "with the shipped model.")
 _RESCRIPT = flags.DEFINE_bool("execute_scripted", False, "Re-execute each goal's own actions "
@@ -120,6 +120,11 @@ def _pretrained():
              for n, t in pretrained.load_tasks(_MODEL.value, _MODELS_DIR.value).items()}
     if not goals:
       raise ValueError(f"the shipped model {_MODEL.value!r} has no goals (tasks.npz)")
+    if _GOALS.value is not None:
+      unknown = [g for g in _GOALS.value if g not in goals]
+      if unknown or not _GOALS.value:
+        raise ValueError(f"--goals: unknown {unknown}; shipped goals: {', '.join(goals)}")
+      goals = {g: goals[g] for g in _GOALS.value}
     if _GIF.value not in goals:
       raise ValueError(f"--gif={_GIF.value!r} is not a shipped goal; goals: {', '.join(goals)}")
     outputs = [os.path.join(out, f) for f in _PRETRAINED_OUTPUTS + (f"plan_{_GIF.value}.gif",)]
@@ -140,11 +145,6 @@ def _pretrained():
   floors = {n: t["scripted_error"] for n, t in meta["tasks"].items() if "scripted_error" in t}
   model = emd.make_model(exp.model)
   period = 2 * exp.voxel.half_extent
-    if _GOALS.value is not None:
-      unknown = [g for g in _GOALS.value if g not in goals]
-      if unknown or not _GOALS.value:
-        raise ValueError(f"--goals: unknown {unknown}; shipped goals: {', '.join(goals)}")
-      goals = {g: goals[g] for g in _GOALS.value}
   # Goals of each plan length run in their own thread with their own simulator (one
   # evaluate call each, the same numbers as one call for all): a simulator with a single
   # world leaves a core idle, which another length's planning or simulation then uses.
