@@ -114,7 +114,7 @@ def main(argv):
   if _SHIPPED.value:
     extra = {n: fold_planning.Goal(*t) for n, t in
              pretrained.load_tasks(_PRETRAINED.value, _MODELS.value).items()
-             if n not in fold_names}
+             if n not in folds.FOLDS}  # the folds themselves are made afresh
   goals = fold_planning.fold_goals(folds.make_goals(fold_names, sim_config, simulator), extra)
   batch_step = backends.make_batch_step_fn(simulator, strict=False,
                                            grasp_period=2 * exp.voxel.half_extent)
