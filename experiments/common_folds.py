@@ -135,8 +135,8 @@ def main(argv):
                   "actions": r.actions.tolist(), "plan_seconds": r.plan_seconds}
               for g, r in res.items()} for p, res in results.items()}
   notes = ["Binary error of the executed outcome to the goal (non-occluded voxels). "
-           "'scripted': the fold's own actions re-executed (the floor); 'do nothing': the "
-           "flat start. Folds: emdjax/sim/folds.py; the paper's Figure 9 shows such folds "
+           "'scripted': the goal's own actions re-executed (the floor); 'do nothing': the "
+           "start state (the flat cloth of a fold). Folds: emdjax/sim/folds.py; the paper's Figure 9 shows such folds "
            "planned, without numbers.",
            "Rows with * use the voxel planner (Figure 4A)."]
   paths = tables.write_with_json(_OUT.value, _STEM.value, "Common folds: closed-loop "

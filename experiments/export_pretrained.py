@@ -10,7 +10,8 @@ bfloat16 ``.npz`` per top-level module (at most 4 MiB each, 8 MB in all), and
 the training command, steps, wall time and device, and every file's sha256
 (``emdjax.pretrained``). Beside it, ``tasks.npz``: the common folds (``--folds``,
 made in C MuJoCo with the dataset's SimConfig) and one test-split task of each
-subsequence type in ``--tasks``, the goals ``experiments/quickstart.py`` plans.
+subsequence type in ``--tasks``, the goals ``experiments/quickstart.py`` plans, with
+their floor (their own actions re-executed in C MuJoCo) in ``meta.json``.
 An existing model directory is refused unless ``--overwrite``.
 """
 
@@ -83,14 +84,17 @@ def main(argv):
   from emdjax.data import dataset  # pylint: disable=g-import-not-at-top
   from emdjax.data import tasks as tasks_lib  # pylint: disable=g-import-not-at-top
   from emdjax.sim import folds  # pylint: disable=g-import-not-at-top
-  goals, notes = {}, {}
+  from emdjax.eval import fold_planning, runs  # pylint: disable=g-import-not-at-top
+  from emdjax.sim import backends  # pylint: disable=g-import-not-at-top
+  sim_config = pretrained.sim_config(dataset.load_meta(_DATA.value))
+  simulator = backends.make_simulator(sim_config, "cpu")
+  goals, info = {}, {}
   if fold_names:
-    sim_config = pretrained.sim_config(dataset.load_meta(_DATA.value))
     print(f"making the folds {', '.join(fold_names)} in C MuJoCo ({sim_config.grid}x"
           f"{sim_config.grid} cloth)", flush=True)
-    for name, r in folds.make_goals(fold_names, sim_config).items():
+    for name, r in folds.make_goals(fold_names, sim_config, simulator).items():
       goals[name] = pretrained.Task(r.states[0], r.goal, r.actions)
-      notes[name] = f"common fold: {folds.get(name).description} (emdjax.sim.folds)"
+      info[name] = {"note": f"common fold: {folds.get(name).description} (emdjax.sim.folds)"}
   if kinds:
     test = dataset.load(_DATA.value, "test")
     chosen = tasks_lib.planning_tasks(test, kinds=kinds, per_kind=1,
@@ -98,11 +102,22 @@ def main(argv):
     for (n, i), t in chosen.items():
       name = f"dataset_{n}-{i}"
       goals[name] = pretrained.Task(*(np.asarray(x[0], np.float32) for x in t[:3]))
-      notes[name] = (f"test split sequence {int(t.seq_index[0])}, states {i}..{i + n} "
-                     f"(subsequence type {n}-{i}, seed {_SEED.value})")
+      info[name] = {"note": f"test split sequence {int(t.seq_index[0])}, states {i}..{i + n} "
+                            f"(subsequence type {n}-{i}, seed {_SEED.value})"}
+  if goals:
+    # The floor, shipped so that the quickstart need not re-simulate it.
+    print("re-executing the goals' own actions in C MuJoCo (the floor)", flush=True)
+    voxel_config = runs.load_run(_RUN.value)[0].voxel
+    step = backends.make_batch_step_fn(simulator, strict=False,
+                                       grasp_period=2 * voxel_config.half_extent)
+    floors = fold_planning.scripted_errors(
+        {n: fold_planning.Goal(*t) for n, t in goals.items()}, step, voxel_config)
+    for name, error in floors.items():
+      info[name]["scripted_error"] = error
+      info[name]["scripted_simulator"] = "cpu (C MuJoCo)"
   path = pretrained.export(_RUN.value, _NAME.value, _OUT.value, data=_DATA.value,
                            command=_COMMAND.value, device=_DEVICE.value, wall_s=_WALL.value,
-                           tasks=goals, task_notes=notes, overwrite=_OVERWRITE.value)
+                           tasks=goals, task_info=info, overwrite=_OVERWRITE.value)
   meta = pretrained.load_meta(_NAME.value, _OUT.value)
   total = sum(f["bytes"] for f in meta["files"].values())
   print(f"wrote {path}: {', '.join(meta['files'])} ({total / 1e6:.2f} MB), step "
