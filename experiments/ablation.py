@@ -17,8 +17,9 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from absl import app, flags, logging
+from absl import flags, logging
 
+from emdjax import _cli
 from emdjax import configs, parallel
 from emdjax.data import config as data_config
 from emdjax.eval import reports, tables
@@ -56,13 +57,28 @@ def experiment_for(name: str, seed: int) -> configs.Experiment:
     train = dataclasses.replace(train, checkpoint_every=_EVAL_EVERY.value)
   model = e.model
   if _FEATURES.value:
-    model = dataclasses.replace(model, features=tuple(int(f) for f in _FEATURES.value))
+    model = dataclasses.replace(model, features=_cli.int_list(_FEATURES.value, "features"))
   return dataclasses.replace(e, model=model, train=train)
 
 
 def planners_for(exp: configs.Experiment) -> list[str]:
   """The paper's planners per configuration: C5 and C6 with both."""
   return ["latent", "voxel"] if exp.plan.mode == "voxel" else ["latent"]
+
+
+def _checks():
+  seeds = _cli.int_list(_SEEDS.value, "seeds")
+  if not _CONFIGS.value or not seeds:
+    _cli.refuse("--configs and --seeds must each name at least one")
+  for name in _CONFIGS.value:
+    _cli.check(experiment_for, name, seeds[0])
+  _cli.at_least(1, num_steps=_NUM_STEPS.value, eval_every=_EVAL_EVERY.value,
+                per_kind=_PER_KIND.value, batch_size=_BATCH.value)
+  _cli.at_least(0, time_plans=_TIME_PLANS.value)
+  if _DEVICES.value is not None:
+    _cli.check(parallel.select_devices, _DEVICES.value)
+  _cli.new_tables(_OUT.value, ["table3", "table4", "table4_times"], _OVERWRITE.value)
+  _cli.dataset(_DATA.value, splits=_SPLITS.value)
 
 
 def main(argv):
@@ -110,4 +126,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

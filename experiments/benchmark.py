@@ -21,7 +21,6 @@ With ``--steps > 0`` there is no settling, so the ``diverged`` column (which inc
 import dataclasses
 import itertools
 import json
-import os
 import resource
 import sys
 import time
@@ -30,12 +29,11 @@ from absl import app
 from absl import flags
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
 # The sim config is plain Python; MuJoCo itself is imported only by the sim task, so
 # the train and plan tasks run where MuJoCo is not installed.
-from emdjax.eval import tables  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.sim.config import SimConfig  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax import _cli
+from emdjax.eval import tables
+from emdjax.sim.config import SimConfig
 
 _TASK = flags.DEFINE_string("task", "sim", "which benchmark to run")
 _OUT = flags.DEFINE_string("out", None, "write the results as JSON here (an existing file "
@@ -255,7 +253,28 @@ _CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: Augm
                                       "all, auto)")
 _COMPUTE_DTYPE = flags.DEFINE_list("compute_dtype", ["float32"], "train/train_parts/plan: "
                                    "ModelConfig.compute_dtype values to time")
+_FEATURES = flags.DEFINE_list("features", None, "train/train_parts/plan/kernels: encoder "
+                              "feature maps replacing the configuration's (a small model, "
+                              "e.g. 2,2,2,2,2,4; rows name it)")
+_M_LAYERS = flags.DEFINE_integer("m_layers", None, "train/train_parts/plan/kernels: layers "
+                                 "of M replacing the configuration's (rows name it)")
 _PAPER_STEPS = 1_250_000
+
+
+def _experiment():
+  """The --config experiment with --features and --m_layers applied; its name says so."""
+  from emdjax import configs  # pylint: disable=g-import-not-at-top
+  e = configs.experiment(_CONFIG.value)
+  sizes = {}
+  if _FEATURES.value:
+    sizes["features"] = _cli.int_list(_FEATURES.value, "features")
+  if _M_LAYERS.value is not None:
+    sizes["m_layers"] = _M_LAYERS.value
+  if not sizes:
+    return e
+  name = e.name + "".join(f" {k}={','.join(map(str, v)) if isinstance(v, tuple) else v}"
+                          for k, v in sizes.items())
+  return dataclasses.replace(e, name=name, model=dataclasses.replace(e.model, **sizes))
 
 
 def _flat_values() -> list[bool | str]:
@@ -313,11 +332,10 @@ def train_task() -> list[dict]:
   """Train steps/s (sampling from a device-resident split inside the jitted scan) and
   batch-sampling time alone; the paper-scale schedule's projected wall time."""
   import jax  # pylint: disable=g-import-not-at-top
-  from emdjax import configs  # pylint: disable=g-import-not-at-top
   from emdjax.data import augment, voxel  # pylint: disable=g-import-not-at-top
   from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
   from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
-  e = configs.experiment(_CONFIG.value)
+  e = _experiment()
   rows = []
   for grid in map(int, _GRID.value):
     vc = dataclasses.replace(e.voxel, subdivide=voxel.subdivision_for(
@@ -412,12 +430,12 @@ def train_parts_task() -> list[dict]:
   conv_impl and compute_dtype."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from emdjax import configs, rng  # pylint: disable=g-import-not-at-top
+  from emdjax import rng  # pylint: disable=g-import-not-at-top
   from emdjax.data import augment, voxel  # pylint: disable=g-import-not-at-top
   from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
   from emdjax.model import emd  # pylint: disable=g-import-not-at-top
   from emdjax.train import losses, trainer  # pylint: disable=g-import-not-at-top
-  e = configs.experiment(_CONFIG.value)
+  e = _experiment()
   grid = int(_GRID.value[0])
   vc = dataclasses.replace(e.voxel, subdivide=voxel.subdivision_for(
       SimConfig(grid=grid).spacing, e.voxel))
@@ -486,8 +504,8 @@ def train_parts_task() -> list[dict]:
 
 
 _PREPARE = flags.DEFINE_list("prepare", ["1"], "plan/kernels: 1 = the planner stacks M's "
-                             "kernels once before its loop (emd.prepare, since session "
-                             "25), 0 = in every iteration, as before")
+                             "kernels once before its loop (emd.prepare, the default), "
+                             "0 = in every iteration")
 
 
 def _plan_combinations(model_config, base):
@@ -509,7 +527,7 @@ def _plan_combinations(model_config, base):
 def plan_task() -> list[dict]:
   """Plan latency per length (one task) and plan_batch throughput, with FLOP counts."""
   import jax  # pylint: disable=g-import-not-at-top
-  from emdjax import configs, rng  # pylint: disable=g-import-not-at-top
+  from emdjax import rng  # pylint: disable=g-import-not-at-top
   from emdjax.model import emd  # pylint: disable=g-import-not-at-top
   from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top
   from emdjax.plan import planner  # pylint: disable=g-import-not-at-top
@@ -517,7 +535,7 @@ def plan_task() -> list[dict]:
     from emdjax.eval import runs  # pylint: disable=g-import-not-at-top
     e, params, _ = runs.load_run(_WORKDIR.value)
   else:
-    e = configs.experiment(_CONFIG.value)
+    e = _experiment()
     params = emd.init(rng.stream(_SEED.value, "init"), e.model)
   pc = dataclasses.replace(e.plan, mode=_MODE.value or e.plan.mode,
                            patience=_PATIENCE.value or e.plan.patience)
@@ -581,7 +599,7 @@ def kernels_task() -> list[dict]:
   the planner's early-stopping search) count one iteration."""
   import jax  # pylint: disable=g-import-not-at-top
   import jax.numpy as jnp  # pylint: disable=g-import-not-at-top
-  from emdjax import configs, hlo, rng  # pylint: disable=g-import-not-at-top
+  from emdjax import hlo, rng  # pylint: disable=g-import-not-at-top
   from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
   from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
   from emdjax.model import emd  # pylint: disable=g-import-not-at-top
@@ -593,7 +611,7 @@ def kernels_task() -> list[dict]:
   except RuntimeError as err:  # no CUDA plugin here: a usage error that says so
     raise ValueError(str(err)) from err
   device = "H100 (deviceless compile)" if sharding else jax.devices()[0].device_kind
-  e = configs.experiment(_CONFIG.value)
+  e = _experiment()
   rows = []
 
   def row(program, counts, per, unit, **fields):
@@ -672,15 +690,24 @@ TASKS = {"sim": sim_task, "train": train_task, "train_parts": train_parts_task,
 
 
 
+def _checks():
+  if _TASK.value not in TASKS:
+    _cli.refuse(f"--task must be one of {sorted(TASKS)}, got {_TASK.value!r}")
+  if _OUT.value:
+    _cli.new_outputs([_OUT.value], _OVERWRITE.value)
+  if _TASK.value != "sim":
+    _experiment()  # a bad size fails here
+  if _TASK.value == "plan" and _WORKDIR.value:
+    _cli.trained_run(_WORKDIR.value)
+  if _TASK.value == "sim" and _START_DATA.value:
+    _cli.dataset(_START_DATA.value, complete=False)
+
+
 def main(argv):
   del argv
-  if _TASK.value not in TASKS:
-    raise app.UsageError(f"--task must be one of {sorted(TASKS)}, got {_TASK.value!r}")
   try:
-    if _OUT.value and not _OVERWRITE.value:
-      tables.refuse_existing([_OUT.value])  # before the work, not after it
     rows = TASKS[_TASK.value]()
-  except (ValueError, FileNotFoundError, FileExistsError) as err:  # named by the error
+  except (ValueError, FileNotFoundError) as err:  # named by the error
     raise app.UsageError(str(err)) from err
   print(_table(rows))
   if _OUT.value:
@@ -689,4 +716,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

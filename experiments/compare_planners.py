@@ -27,11 +27,12 @@ import functools
 import os
 import time
 
-from absl import app, flags, logging
+from absl import flags, logging
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from emdjax import _cli
 from emdjax import rng
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
@@ -106,13 +107,23 @@ def _summary_cells(errors, seconds_per_task, round_seconds, evals, k):
           f"{1e3 * seconds_per_task:.2f}", f"{round_seconds:.4f}", evals, k]
 
 
+def _checks():
+  _cli.new_tables(_OUT.value, [_STEM.value], _OVERWRITE.value)
+  _cli.check(reports.check_grasp_weight, _GRASP.value, _GRASP_R.value)
+  _cli.check(tasks_lib.parse_kinds, _KINDS.value)
+  _cli.each_of("planners", _PLANNERS.value, ("irprop", "cem", "random"))
+  _cli.at_least(1, per_kind=_PER_KIND.value, batch_size=_BATCH.value,
+                population=_POPULATION.value, iterations=_ITERATIONS.value,
+                num_elites=_ELITES.value)
+  _cli.at_least(0, eval_chunk=_CHUNK.value)
+  _cli.dataset(_DATA.value, splits=_SPLITS.value)
+  for run in _RUNS.value:
+    _cli.trained_run(run)
+
+
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  if not _OVERWRITE.value:  # before any work (tables.write would, but at the end)
-    tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{e}")
-                            for e in ("md", "csv", "json")])
-  reports.check_grasp_weight(_GRASP.value, _GRASP_R.value)
   kinds = tasks_lib.parse_kinds(_KINDS.value)
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   loaded = [runs.load_run(w) for w in _RUNS.value]
@@ -216,4 +227,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

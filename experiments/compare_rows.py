@@ -16,13 +16,11 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 
-from absl import app, flags
+from absl import flags
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from emdjax.eval import paired, tables  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax import _cli
+from emdjax.eval import paired, tables
 
 _A = flags.DEFINE_string("a", None, "Table 4 JSON of row a.", required=True)
 _A_ROW = flags.DEFINE_string("a_row", None, "Row a (e.g. 'C4').", required=True)
@@ -38,17 +36,25 @@ def _load(path: str) -> dict:
     with open(path) as f:
       return json.load(f)
   except (OSError, json.JSONDecodeError) as e:
-    raise SystemExit(f"cannot read a Table 4 JSON from {path}: {e}") from e
+    _cli.refuse(f"cannot read a Table 4 JSON from {path}: {e}")
+
+
+def _tables() -> tuple[dict, dict]:
+  a = _load(_A.value)
+  return a, (a if not _B.value or _B.value == _A.value else _load(_B.value))
+
+
+def _checks():
+  _cli.new_outputs([os.path.join(_OUT.value, f"{_STEM.value}.{e}") for e in ("md", "csv")],
+                   _OVERWRITE.value)
+  a, b = _tables()
+  _cli.check(paired.compare, a, _A_ROW.value, b, _B_ROW.value)
 
 
 def main(argv):
   del argv
-  a = _load(_A.value)
-  b = a if not _B.value or _B.value == _A.value else _load(_B.value)
-  try:
-    stats = paired.compare(a, _A_ROW.value, b, _B_ROW.value)
-  except ValueError as e:
-    raise SystemExit(f"compare_rows: {e}") from e
+  a, b = _tables()
+  stats = paired.compare(a, _A_ROW.value, b, _B_ROW.value)
   fmt = lambda x: "-" if x != x else f"{x:+.4f}"  # NaN (one task): no standard error
   header = ["split", "kind", "tasks", f"{_A_ROW.value} mean", f"{_B_ROW.value} mean",
             "paired diff (b - a)", "std error", "b better", "ties"]
@@ -68,4 +74,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import os
 
-from absl import app, flags, logging
+from absl import flags, logging
 
+from emdjax import _cli
 from emdjax.eval import reports, tables
 from emdjax.plan import config as plan_config
 
@@ -55,12 +56,23 @@ _WARM = flags.DEFINE_bool(
     "rest of the previous round's plan (beyond the paper); rows '<run> +warm'.")
 
 
+def _checks():
+  if _BUDGET.value is not None:
+    _cli.check(plan_config.parse_budget, _BUDGET.value)
+  _cli.check(reports.check_grasp_weight, _GRASP.value, _GRASP_R.value)
+  _cli.each_of("planners", _PLANNERS.value, ("latent", "voxel"))
+  _cli.each_of("baselines", _BASELINES.value, ("nothing", "random", "truth"))
+  _cli.at_least(1, per_kind=_PER_KIND.value, batch_size=_BATCH.value)
+  _cli.at_least(0, figures=_FIGURES.value, time_plans=_TIMES.value)
+  _cli.new_tables(_OUT.value, [_STEM.value, f"{_STEM.value}_times"], _OVERWRITE.value)
+  _cli.dataset(_DATA.value, splits=_SPLITS.value)
+  for run in _RUNS.value:
+    _cli.trained_run(run)
+
+
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
-  if _BUDGET.value is not None:  # a bad spec fails here, before any work
-    plan_config.parse_budget(_BUDGET.value)
-  reports.check_grasp_weight(_GRASP.value, _GRASP_R.value)
   fig_dir = os.path.join(_OUT.value, "figures") if _FIGURES.value else None
   batch_step = reports.make_batch_step(_DATA.value, _BACKEND.value, _BATCH.value)
   results, timing = reports.planning_report(
@@ -78,4 +90,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import os
 
-from absl import app, flags, logging
+from absl import flags, logging
 
+from emdjax import _cli
 from emdjax.eval import reports, tables
 
 _DATA = flags.DEFINE_string("data", None, "Dataset directory.", required=True)
@@ -25,6 +26,13 @@ _WHICH = flags.DEFINE_enum("which", "best", ["best", "last"], "Checkpoint to eva
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing table files.")
 
 
+def _checks():
+  _cli.at_least(1, max_examples=_MAX.value)
+  _cli.new_tables(_OUT.value, [_STEM.value], _OVERWRITE.value)
+  _cli.dataset(_DATA.value, splits=_SPLITS.value)
+  for run in _RUNS.value:
+    _cli.trained_run(run, _WHICH.value)
+
 
 def main(argv):
   del argv
@@ -37,4 +45,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -16,16 +16,13 @@ Killed and restarted with the same flags, it finishes the same dataset.
 import dataclasses
 import json
 import os
-import sys
 
-from absl import app
 from absl import flags
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from emdjax.sim import backends  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.sim import generate  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.sim.config import GenerateConfig, SimConfig  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax import _cli
+from emdjax.sim import backends
+from emdjax.sim import generate
+from emdjax.sim.config import GenerateConfig, SimConfig
 
 _OUT = flags.DEFINE_string("out", None, "output dataset directory", required=True)
 _BACKEND = flags.DEFINE_enum("backend", "cpu", ["cpu", "mjx"], "simulator backend")
@@ -66,10 +63,25 @@ _SIM_FLAGS = _define_config_flags(SimConfig)
 _GEN_FLAGS = _define_config_flags(GenerateConfig)
 
 
+def _configs() -> tuple[SimConfig, GenerateConfig]:
+  return (SimConfig(**{k: v.value for k, v in _SIM_FLAGS.items()}),
+          GenerateConfig(**{k: v.value for k, v in _GEN_FLAGS.items()}))
+
+
+def _checks():
+  _cli.check(_configs)
+  for flag in (_BATCH, _POOL, _NACON, _NJMAX):
+    if flag.value is not None and flag.value < 1:
+      _cli.refuse(f"--{flag.name} must be >= 1, got {flag.value}")
+  if _NTHREAD.value < 0:
+    _cli.refuse(f"--nthread must be >= 0 (0: all CPUs), got {_NTHREAD.value}")
+  if os.path.exists(_OUT.value) and not os.path.isdir(_OUT.value):
+    _cli.refuse(f"--out {_OUT.value!r} exists and is not a directory")
+
+
 def main(argv):
   del argv
-  sim_config = SimConfig(**{k: v.value for k, v in _SIM_FLAGS.items()})
-  gen_config = GenerateConfig(**{k: v.value for k, v in _GEN_FLAGS.items()})
+  sim_config, gen_config = _configs()
   options = {}
   if _BACKEND.value == "cpu":
     options["nthread"] = _NTHREAD.value
@@ -80,10 +92,12 @@ def main(argv):
       options["njmax"] = _NJMAX.value
     if _GRAPH_MODE.value:
       options["graph_mode"] = _GRAPH_MODE.value
-  summary = generate.generate(_OUT.value, sim_config, gen_config, backend=_BACKEND.value,
-                              batch_size=_BATCH.value, progress=_PROGRESS.value,
-                              pool_chunks=_POOL.value, backend_options=options,
-                              devices=_DEVICES.value)
+  # generate raises ValueError only for its arguments and for an output path that holds
+  # another dataset, before it simulates anything.
+  summary = _cli.check(generate.generate, _OUT.value, sim_config, gen_config,
+                       backend=_BACKEND.value, batch_size=_BATCH.value,
+                       progress=_PROGRESS.value, pool_chunks=_POOL.value,
+                       backend_options=options, devices=_DEVICES.value)
   print(f"dataset    {summary['path']}")
   print(f"sequences  {summary['sequences']} ({summary['generated']} generated this run)")
   print(f"rejected   {summary['rejected']}")
@@ -94,4 +108,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

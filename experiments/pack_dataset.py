@@ -10,6 +10,7 @@ import json
 from absl import app
 from absl import flags
 
+from emdjax import _cli
 from emdjax.data import compact
 
 _SRC = flags.DEFINE_string("src", None, "dataset (or, with --unpack, compact copy)",
@@ -17,6 +18,15 @@ _SRC = flags.DEFINE_string("src", None, "dataset (or, with --unpack, compact cop
 _DST = flags.DEFINE_string("dst", None, "new output directory", required=True)
 _UNPACK = flags.DEFINE_bool("unpack", False, "rebuild a dataset from a compact copy")
 _MAX_MB = flags.DEFINE_float("max_file_mb", 15.0, "largest vertex file, MiB")
+
+
+def _checks():
+  if not _MAX_MB.value > 0:
+    _cli.refuse(f"--max_file_mb must be > 0, got {_MAX_MB.value}")
+  meta = _cli.dataset(_SRC.value, complete=not _UNPACK.value)
+  if _UNPACK.value and "compact" not in meta:
+    _cli.refuse(f"--src {_SRC.value!r} is not a compact copy (no 'compact' in meta.json)")
+  _cli.new_outputs([_DST.value])
 
 
 def main(argv):
@@ -33,4 +43,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -34,8 +34,9 @@ import time
 
 import jax
 import numpy as np
-from absl import app, flags, logging
+from absl import flags, logging
 
+from emdjax import _cli
 from emdjax import configs, rng
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
@@ -76,11 +77,30 @@ _RESCRIPT = flags.DEFINE_bool("execute_scripted", False, "Re-execute each goal's
 
 def _experiment(steps: int, features, lr: float, seed: int):
   e = configs.experiment("C4")
-  model = dataclasses.replace(e.model, features=tuple(int(f) for f in features))
+  model = dataclasses.replace(e.model, features=_cli.int_list(features, "features"))
   train = dataclasses.replace(e.train, num_steps=steps, eval_every=max(1, steps // 4),
                               log_every=max(1, steps // 20), checkpoint_every=steps,
                               learning_rate=lr, seed=seed, patience=2)
   return dataclasses.replace(e, model=model, train=train)
+
+
+def _data_configs():
+  sequences = _cli.int_list(_SEQUENCES.value, "sequences")
+  if len(sequences) != 3:
+    _cli.refuse(f"--sequences must be three counts (train, test, validation), got "
+                f"{','.join(_SEQUENCES.value)!r}")
+  num_train, num_test, num_val = sequences
+  return (configs.SimConfig(grid=_GRID.value),
+          configs.GenerateConfig(num_train=num_train, num_test=num_test, num_val=num_val,
+                                 seed=_SEED.value, chunk_size=8))
+
+
+def _checks():
+  _cli.check(_data_configs)
+  _cli.check(_experiment, _STEPS.value, _FEATURES.value, _LR.value, _SEED.value)
+  _cli.at_least(1, tasks=_TASKS.value)
+  if os.path.exists(_OUT.value) and not os.path.isdir(_OUT.value):
+    _cli.refuse(f"--out {_OUT.value!r} exists and is not a directory")
 
 
 _PRETRAINED_OUTPUTS = ("folds_table.md", "folds_table.csv", "folds_report.json",
@@ -219,10 +239,7 @@ def main(argv):
   from emdjax.sim import backends, generate, manipulation  # pylint: disable=g-import-not-at-top
 
   # 1. Data.
-  num_train, num_test, num_val = (int(s) for s in _SEQUENCES.value)
-  sim_config = configs.SimConfig(grid=_GRID.value)
-  gen_config = configs.GenerateConfig(num_train=num_train, num_test=num_test, num_val=num_val,
-                                      seed=_SEED.value, chunk_size=8)
+  sim_config, gen_config = _data_configs()
   data_dir = os.path.join(out, "data")
   print(f"[1/4] generating {gen_config.num_sequences} sequences of {gen_config.length} "
         f"manipulations ({sim_config.grid}x{sim_config.grid} cloth, C MuJoCo) in {data_dir}",
@@ -308,4 +325,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -25,10 +25,11 @@ import dataclasses
 import os
 import time
 
-from absl import app, flags, logging
+from absl import flags, logging
 import jax
 import numpy as np
 
+from emdjax import _cli
 from emdjax import rng
 from emdjax.data import voxel
 from emdjax.eval import figures, reports, runs, tables
@@ -42,7 +43,9 @@ _DATA = flags.DEFINE_string("data", None, "Dataset directory (its simulator is u
 _RUNS = flags.DEFINE_list("runs", [], "Trained run directory (the first is used).")
 _BACKEND = flags.DEFINE_enum("backend", "cpu", ["cpu", "mjx"], "Simulator backend.")
 _BATCH = flags.DEFINE_integer("batch_size", 1, "Simulator worlds per call (mjx).")
-_REGIONS = flags.DEFINE_list("regions", ["left", "right", "bottom", "top"],
+REGIONS = ("left", "right", "bottom", "top")  # the halves region_box knows
+
+_REGIONS = flags.DEFINE_list("regions", list(REGIONS),
                              "Halves of the flat cloth to fold into.")
 _STEPS = flags.DEFINE_integer("steps", 1, "Manipulations (closed loop).")
 _MARGIN = flags.DEFINE_float("margin", 1.0, "Region margin around the half, in xy voxels.")
@@ -141,15 +144,22 @@ def _figure(path, rows):
   plt.close(fig)
 
 
+def _checks():
+  if not _RUNS.value:
+    _cli.refuse("--runs must name a trained run directory")
+  _cli.new_outputs([os.path.join(_OUT.value, f"region_goal.{e}")
+                    for e in ("md", "csv", "json", "png")], _OVERWRITE.value)
+  _cli.check(reports.check_grasp_weight, _GRASP.value, _GRASP_R.value)
+  _cli.each_of("regions", _REGIONS.value, REGIONS)
+  _cli.at_least(1, steps=_STEPS.value, batch_size=_BATCH.value)
+  _cli.at_least(0, num_instances=_INSTANCES.value, max_iterations=_ITERS.value)
+  _cli.dataset(_DATA.value, complete=False)
+  _cli.trained_run(_RUNS.value[0])
+
+
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  if not _RUNS.value:
-    raise ValueError("--runs must name a trained run directory")
-  paths = [os.path.join(_OUT.value, f"region_goal.{e}") for e in ("md", "csv", "json", "png")]
-  if not _OVERWRITE.value and any(os.path.exists(p) for p in paths):
-    raise FileExistsError(f"refusing to overwrite files in {_OUT.value}; pass --overwrite")
-  reports.check_grasp_weight(_GRASP.value, _GRASP_R.value)
   exp, params, _ = runs.load_run(_RUNS.value[0])
   plan_config = dataclasses.replace(
       exp.plan, num_instances=_INSTANCES.value or exp.plan.num_instances,
@@ -246,4 +256,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -22,8 +22,8 @@ CPU plumbing check (fake devices; not a speed claim on a small machine):
   python experiments/scaling.py --fake_cpu_devices=4 --counts=1,2,4
 
 ``--fake_cpu_devices=N`` sets ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
-and ``JAX_PLATFORMS=cpu`` before JAX is first imported: this module imports JAX
-(and everything that imports it) only inside ``main``, after the flags are parsed.
+and the CPU platform before JAX starts a backend: nothing here touches a device
+before ``main``, after the flags are parsed.
 """
 
 import dataclasses
@@ -37,7 +37,7 @@ from absl import app
 from absl import flags
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from emdjax import _cli
 
 PATHS = ("plan", "train", "sim")
 
@@ -45,7 +45,9 @@ _COUNTS = flags.DEFINE_list("counts", ["1", "2", "4"], "device counts D to run")
 _WHAT = flags.DEFINE_list("what", list(PATHS), f"paths to measure, of {', '.join(PATHS)}")
 _FAKE = flags.DEFINE_integer("fake_cpu_devices", 0, "if > 0: run on this many fake CPU "
                              "devices (XLA_FLAGS, set before JAX is imported)")
-_OUT = flags.DEFINE_string("out", None, "write the results as JSON here")
+_OUT = flags.DEFINE_string("out", None, "write the results as JSON here (an existing file "
+                           "is refused before any work, unless --overwrite)")
+_OVERWRITE = flags.DEFINE_bool("overwrite", False, "replace an existing --out file")
 _FEATURES = flags.DEFINE_list("features", ["2", "2", "4", "4", "4", "8"],
                               "encoder feature maps, or c4 for the paper's C4 model "
                               "(its voxel shape too)")
@@ -107,8 +109,9 @@ def _setup_jax(fake: int):
     kept = [f for f in os.environ.get("XLA_FLAGS", "").split()
             if not f.startswith("--xla_force_host_platform_device_count")]
     os.environ["XLA_FLAGS"] = " ".join(kept + [flag])
-    os.environ["JAX_PLATFORMS"] = "cpu"
   import jax  # pylint: disable=g-import-not-at-top
+  if fake:
+    jax.config.update("jax_platforms", "cpu")
   if fake and len(jax.local_devices()) != fake:
     raise app.UsageError(f"--fake_cpu_devices={fake} did not take effect (JAX has "
                          f"{len(jax.local_devices())} devices: was its backend started "
@@ -259,12 +262,10 @@ def _table(rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+def _checks():
   if _FAKE.value < 0:
     raise app.UsageError(f"--fake_cpu_devices must be >= 0, got {_FAKE.value}")
-  counts = _int_list(_COUNTS)
+  _int_list(_COUNTS)
   what = [w.strip() for w in _WHAT.value]
   bad = [w for w in what if w not in RATES]
   if not what or bad:
@@ -273,6 +274,16 @@ def main(argv):
   for flag in (_TASKS, _PLAN_N, _PLAN_INSTANCES, _PLAN_ITERS, _SEEDS, _TRAIN_STEPS, _BATCH,
                _WORLDS, _GRID, _REPEATS):
     _positive(flag, flag.value)
+  _model_config()
+  if _OUT.value:
+    _cli.new_outputs([_OUT.value], _OVERWRITE.value)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {' '.join(argv[1:])}")
+  counts = _int_list(_COUNTS)
+  what = [w.strip() for w in _WHAT.value]
   jax = _setup_jax(_FAKE.value)
   available = len(jax.local_devices())
   # The cpu sim backend's "devices" are C MuJoCo simulators, not JAX devices.
@@ -304,4 +315,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

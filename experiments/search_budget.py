@@ -31,11 +31,12 @@ import dataclasses
 import os
 import time
 
-from absl import app, flags, logging
+from absl import flags, logging
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from emdjax import _cli
 from emdjax import rng
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
@@ -99,17 +100,28 @@ def budget_rows(losses: dict, ref: str, start: np.ndarray) -> dict:
   return out
 
 
+def _budget_names() -> list[str]:
+  """The distinct budgets of --budgets in canonical form, the reference first."""
+  return list(dict.fromkeys(plan_config_lib.format_budget(plan_config_lib.parse_budget(s))
+                            for s in _BUDGETS.value))
+
+
+def _checks():
+  _cli.new_tables(_OUT.value, [_STEM.value], _OVERWRITE.value)
+  _cli.check(tasks_lib.parse_kinds, _KINDS.value)
+  if not _cli.check(_budget_names):
+    _cli.refuse("--budgets is empty")
+  _cli.at_least(1, per_kind=_PER_KIND.value)
+  _cli.at_least(0, time_plans=_TIMES.value)
+  _cli.dataset(_DATA.value, splits=_SPLITS.value)
+  _cli.trained_run(_RUN.value)
+
+
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  if not _OVERWRITE.value:  # before any work
-    tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{e}")
-                            for e in ("md", "csv", "json")])
   kinds = tasks_lib.parse_kinds(_KINDS.value)
-  names = list(dict.fromkeys(plan_config_lib.format_budget(plan_config_lib.parse_budget(s))
-                             for s in _BUDGETS.value))  # a bad spec fails here
-  if not names:
-    raise ValueError("--budgets is empty")
+  names = _budget_names()
   exp, params, _ = runs.load_run(_RUN.value)
   budgets = {b: plan_config_lib.with_budget(exp.plan, b) for b in names}
   model = emd.make_model(exp.model)
@@ -188,4 +200,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -18,14 +18,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 
-from absl import app, flags
+from absl import flags
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from emdjax.eval import fidelity, reports, tables  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.sim import backends  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax import _cli
+from emdjax.eval import fidelity, reports, tables
+from emdjax.sim import backends
 
 _DATA = flags.DEFINE_string("data", None, "Dataset directory.", required=True)
 _SPLIT = flags.DEFINE_enum("split", "test", ["train", "test", "validation"], "Split to rerun.")
@@ -48,12 +46,18 @@ def parse_budget(text: str) -> tuple[int, int]:
   return int(parts[0]), int(parts[1])
 
 
+def _checks():
+  for b in _BUDGETS.value:
+    _cli.check(parse_budget, b)
+  _cli.at_least(1, num=_NUM.value, batch_size=_BATCH.value)
+  _cli.new_tables(_OUT.value, [_STEM.value], _OVERWRITE.value)
+  _cli.dataset(_DATA.value)
+  _cli.check(fidelity.transitions, _DATA.value, _SPLIT.value, _NUM.value)
+
+
 def main(argv):
   del argv
   budgets = [parse_budget(b) for b in _BUDGETS.value]
-  if not _OVERWRITE.value:  # before the simulations, not after them
-    tables.refuse_existing([os.path.join(_OUT.value, f"{_STEM.value}.{ext}")
-                            for ext in ("md", "csv", "json")])
   base = reports.sim_config(_DATA.value)
   data = fidelity.transitions(_DATA.value, _SPLIT.value, _NUM.value)
   vc = fidelity.voxel_config_for(base)
@@ -90,4 +94,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

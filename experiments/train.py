@@ -11,21 +11,17 @@ refused. Output in the workdir: checkpoints/{last,best}, metrics.jsonl, curves.p
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 
-from absl import app
 from absl import logging
 from absl import flags
+import jax
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-import jax  # pylint: disable=g-import-not-at-top,wrong-import-position
-
-from emdjax import configs  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.model.config import COMPUTE_DTYPES, CONV_IMPLS  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.train import trainer  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax import _cli
+from emdjax import configs
+from emdjax.data import config as data_config
+from emdjax.model.config import COMPUTE_DTYPES, CONV_IMPLS
+from emdjax.train import trainer
 
 _CONFIG = flags.DEFINE_string("config", "C4", "paper configuration: C0..C7 or C4-occ")
 _DATA = flags.DEFINE_string("data", None, "dataset directory (experiments/generate_data.py)",
@@ -67,10 +63,10 @@ def _replace(obj, **changes):
 def build_experiment(name: str):
   """The named experiment with the command-line overrides applied."""
   e = configs.experiment(name)
-  shape = tuple(int(s) for s in _VOXEL_SHAPE.value) if _VOXEL_SHAPE.value else None
+  shape = _cli.int_list(_VOXEL_SHAPE.value, "voxel_shape")
   model = _replace(e.model, m_layers=_M_LAYERS.value, voxel_shape=shape,
                    conv_impl=_CONV_IMPL.value, compute_dtype=_COMPUTE_DTYPE.value,
-                   features=tuple(int(f) for f in _FEATURES.value) if _FEATURES.value else None)
+                   features=_cli.int_list(_FEATURES.value, "features"))
   train = _replace(e.train, num_steps=_NUM_STEPS.value, eval_every=_EVAL_EVERY.value,
                    log_every=_LOG_EVERY.value, checkpoint_every=_CKPT_EVERY.value,
                    steps_per_call=_STEPS_PER_CALL.value, patience=_PATIENCE.value,
@@ -80,14 +76,23 @@ def build_experiment(name: str):
                              voxel=_replace(e.voxel, shape=shape))
 
 
+def _augment_config():
+  return _replace(data_config.AugmentConfig(), batch_size=_BATCH.value)
+
+
+def _checks():
+  _cli.check(build_experiment, _CONFIG.value)
+  _cli.check(_augment_config)
+  if _TIME_LIMIT.value is not None and not _TIME_LIMIT.value >= 0:
+    _cli.refuse(f"--time_limit_s must be >= 0, got {_TIME_LIMIT.value}")
+  _cli.dataset(_DATA.value)
+
+
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)  # orbax logs every checkpoint step at INFO
-  try:
-    e = build_experiment(_CONFIG.value)
-  except ValueError as err:
-    raise app.UsageError(str(err)) from err
-  augment_config = _replace(data_config.AugmentConfig(), batch_size=_BATCH.value)
+  e = build_experiment(_CONFIG.value)
+  augment_config = _augment_config()
   print(f"training {e.name} ({e.description}) in {_WORKDIR.value}: "
         f"{e.train.num_steps} steps of {augment_config.batch_size}, "
         f"device {jax.devices()[0].platform}", flush=True)
@@ -103,4 +108,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

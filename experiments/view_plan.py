@@ -21,8 +21,9 @@ import os
 import time
 
 import numpy as np
-from absl import app, flags, logging
+from absl import flags, logging
 
+from emdjax import _cli
 from emdjax import rng
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
@@ -66,14 +67,28 @@ def _show_in_viewer(config, frames, seconds_per_frame: float) -> None:
       time.sleep(seconds_per_frame)
 
 
+def _checks():
+  try:
+    tasks_lib.parse_kinds([_KIND.value])
+  except ValueError:
+    _cli.refuse(f"--kind must be one of Table 4's types "
+                f"{', '.join(f'{n}-{i}' for n, i in tasks_lib.KINDS)}, got {_KIND.value!r}")
+  if _INDEX.value < 0:
+    _cli.refuse(f"--index must be >= 0, got {_INDEX.value}")
+  if _VIDEO_EVERY.value is not None and _VIDEO_EVERY.value < 1:
+    _cli.refuse(f"--video_every must be >= 1, got {_VIDEO_EVERY.value}")
+  if not _VIDEO_FPS.value > 0:
+    _cli.refuse(f"--video_fps must be > 0, got {_VIDEO_FPS.value}")
+  if _VIDEO.value and os.path.splitext(_VIDEO.value)[1].lower() not in (".gif", ".mp4"):
+    _cli.refuse(f"--video must end in .gif or .mp4, got {_VIDEO.value!r}")
+  _cli.check(dataset.split_range, _cli.dataset(_DATA.value), _SPLIT.value)
+  _cli.trained_run(_RUN.value)
+
+
 def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)
-  if _VIDEO_EVERY.value is not None and _VIDEO_EVERY.value < 1:
-    raise app.UsageError(f"--video_every must be >= 1, got {_VIDEO_EVERY.value}")
-  if _VIDEO.value and os.path.splitext(_VIDEO.value)[1].lower() not in (".gif", ".mp4"):
-    raise app.UsageError(f"--video must end in .gif or .mp4, got {_VIDEO.value!r}")
-  n, i = (int(s) for s in _KIND.value.split("-"))
+  (n, i), = tasks_lib.parse_kinds([_KIND.value])
   exp, params, _ = runs.load_run(_RUN.value)
   split = dataset.load(_DATA.value, _SPLIT.value)
   tasks = tasks_lib.planning_tasks(split, kinds=((n, i),), per_kind=_INDEX.value + 1,
@@ -116,4 +131,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

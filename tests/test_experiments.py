@@ -4,7 +4,6 @@ Each launcher runs as a subprocess exactly as a user types it; the checks are on
 the structure of what it writes and on the numbers being finite and in range.
 """
 
-import csv
 import json
 import os
 import subprocess
@@ -17,33 +16,9 @@ from emdjax.data import dataset
 from emdjax.sim import cloth
 from emdjax.sim.config import SimConfig
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-TINY_MODEL = ["--features=2,2,2,2,2,4"]
+from conftest import ROOT, TINY_FEATURES_FLAG, csv_rows as _csv_rows, run_launcher as _run
 
-
-def _run(script, *args, timeout=600, check=True):
-  """The script's stdout; with ``check=False`` the finished process, whatever its code."""
-  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", script), *args],
-                        cwd=ROOT, capture_output=True, text=True, timeout=timeout,
-                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
-  if not check:
-    return proc
-  assert proc.returncode == 0, f"{script} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-  return proc.stdout
-
-
-def _csv_rows(path):
-  with open(path) as f:
-    return [r for r in csv.reader(f) if r and not r[0].startswith("#")]
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-  out = tmp_path_factory.mktemp("data") / "tiny"
-  _run("generate_data.py", f"--out={out}", "--grid=5", "--num_train=6", "--num_test=6",
-       "--num_val=2", "--chunk_size=7", "--progress=false")
-  return str(out)
-
+TINY_MODEL = [TINY_FEATURES_FLAG]
 
 def test_generate_launcher_wrote_a_complete_dataset(tiny_data):
   meta = json.load(open(os.path.join(tiny_data, "meta.json")))
@@ -52,6 +27,7 @@ def test_generate_launcher_wrote_a_complete_dataset(tiny_data):
   assert v.shape == (14, 4, 25, 3) and np.all(np.isfinite(v))
 
 
+@pytest.mark.slow
 def test_ablation_writes_every_table(tiny_data, tmp_path):
   out = tmp_path / "results"
   _run("ablation.py", f"--data={tiny_data}", f"--workdir={tmp_path / 'runs'}",
@@ -78,15 +54,17 @@ def test_ablation_writes_every_table(tiny_data, tmp_path):
   assert {r[0] for r in t5[1:]} == {"C4", "C5", "C5*"}
   assert all(float(r[1].split()[0]) > 0 for r in t5[1:])
   assert any(f.startswith("plans_") for f in os.listdir(out / "figures"))
-  # Rerunning resumes finished runs and refuses to overwrite the tables.
-  proc = subprocess.run([sys.executable, os.path.join(ROOT, "experiments", "ablation.py"),
-                         f"--data={tiny_data}", f"--workdir={tmp_path / 'runs'}",
-                         "--configs=C4", "--num_steps=6", "--eval_every=3", *TINY_MODEL,
-                         f"--out={out}", "--splits=test", "--per_kind=1", "--time_plans=0"],
-                        cwd=ROOT, capture_output=True, text=True, timeout=600)
+  # A rerun refuses to overwrite the tables before it trains or evaluates anything.
+  before = {str(p): p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("*")}
+  proc = _run("ablation.py", f"--data={tiny_data}", f"--workdir={tmp_path / 'runs'}",
+              "--configs=C4", "--num_steps=6", "--eval_every=3", *TINY_MODEL, f"--out={out}",
+              "--splits=test", "--per_kind=1", "--time_plans=0", check=False)
   assert proc.returncode != 0 and "refusing to overwrite" in proc.stderr
+  assert proc.stdout == ""  # no "== C4 ..." training line
+  assert {str(p): p.stat().st_mtime_ns for p in (tmp_path / "runs").rglob("*")} == before
 
 
+@pytest.mark.slow
 def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   run = tmp_path / "run"
   _run("train.py", "--config=C4", f"--data={tiny_data}", f"--workdir={run}", "--num_steps=4",
@@ -141,6 +119,7 @@ def test_train_then_evaluate_launchers(tiny_data, tmp_path):
   assert proc.returncode != 0 and "no row 'C9'" in proc.stderr
 
 
+@pytest.mark.slow
 def test_view_plan_renders_headless(tiny_data, tmp_path):
   run = tmp_path / "run"
   _run("train.py", "--config=C4", f"--data={tiny_data}", f"--workdir={run}", "--num_steps=2",
@@ -220,9 +199,9 @@ def test_train_choice_picks_the_fastest_whole_step(tmp_path):
   assert run(tmp_path / "ahead.json") == "--conv_impl=gemm --scan_unroll=1 --sample_ahead=100"
 
 
-def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
-  # The benchmark's CPU-cheap settings: a 5 x 5 cloth for two steps' worth of drag, and
-  # C4 plans that stop after one stagnant iteration, in both gradient modes.
+@pytest.mark.slow
+def test_benchmark_sim_task_writes_its_rows(tmp_path):
+  # The benchmark's CPU-cheap settings: a 5 x 5 cloth for two steps' worth of drag.
   out = tmp_path / "sim.json"
   _run("benchmark.py", "--task=sim", "--backend=cpu", "--grid=5", "--worlds=2",
        "--steps=20", "--repeats=0", "--rest_speed=0.5", f"--out={out}")
@@ -256,10 +235,15 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   bad = _run("benchmark.py", "--task=sim", "--backend=cpu", "--grid=7", "--worlds=1",
              "--steps=20", "--repeats=0", f"--start_data={data}", check=False)
   assert bad.returncode != 0 and "holds 25 vertices per state" in bad.stderr
+
+
+@pytest.mark.slow
+def test_benchmark_plan_task_writes_its_rows(tmp_path):
+  # C4 (tiny widths) plans that stop after one stagnant iteration, in both gradient modes.
   out = tmp_path / "plan.json"
   _run("benchmark.py", "--task=plan", "--plan_lengths=1", "--plan_batch=2", "--repeats=1",
        "--plan_patience=1", "--grad_mode=reverse,forward", "--plan_check_every=1,3",
-       f"--out={out}")
+       *TINY_MODEL, f"--out={out}")
   rows = json.load(open(out))["rows"]
   assert [(r["task"], r["check_every"], r["grad_mode"]) for r in rows] == [
       ("plan", 1, "reverse"), ("plan_batch", 1, "reverse"), ("plan", 1, "forward"),
@@ -277,28 +261,31 @@ def test_benchmark_sim_and_plan_tasks_write_their_rows(tmp_path):
   assert single[1]["gflop_per_plan_max"] > 3 * single[0]["gflop_per_plan_max"]
 
 
+@pytest.mark.slow
 def test_benchmark_train_task_times_each_sample_ahead_and_merge(tmp_path):
   out = tmp_path / "train.json"
   _run("benchmark.py", "--task=train", "--grid=5", "--steps_per_call=2", "--repeats=1",
        "--conv_impl=gemm", "--sample_ahead=0,2", "--merge_pullbacks=1,0",
-       "--candidate_search=all", f"--out={out}")
+       "--candidate_search=all", *TINY_MODEL, f"--out={out}")
   rows = json.load(open(out))["rows"]
   assert [(r["task"], r["sample_ahead"], r["merge_pullbacks"], r["steps_per_call"])
           for r in rows] == [("train", 0, True, 2), ("train", 0, False, 2),
                              ("train", 2, True, 2), ("train", 2, False, 2)]
   assert {r["candidate_search"] for r in rows} == {"all"}
   assert {r["flat_params"] for r in rows} == {False}  # "auto", as this CPU resolves it
+  assert {r["config"] for r in rows} == {"C4 features=2,2,2,2,2,4"}  # the sizes named
   for r in rows:
     assert r["steps_per_s"] > 0 and r["sample_batch_ms"] > 0
     np.testing.assert_allclose(r["paper_schedule_min"], 1_250_000 / r["steps_per_s"] / 60)
 
 
+@pytest.mark.slow
 def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path):
   out = tmp_path / "kernels.json"
   _run("benchmark.py", "--task=kernels", "--target=local", "--grid=5", "--steps_per_call=2",
        "--conv_impl=gemm", "--sample_ahead=0", "--flat_params=1,0", "--fold_biases=1,0",
        "--plan_lengths=1", "--grad_mode=reverse", "--plan_check_every=1,3", "--prepare=1,0",
-       f"--out={out}")
+       *TINY_MODEL, f"--out={out}")
   rows = json.load(open(out))["rows"]
   # fold_biases acts only with flat_params: no second tree row.
   assert [(r["program"], r.get("check_every"), r.get("prepare"), r.get("flat_params"),
@@ -323,6 +310,7 @@ def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path)
   assert bad.returncode != 0 and "CUDA plugin" in bad.stderr
 
 
+@pytest.mark.slow
 def test_solver_fidelity_writes_its_table_and_refuses_to_overwrite(tiny_data, tmp_path):
   out = tmp_path / "fid"
   _run("solver_fidelity.py", f"--data={tiny_data}", "--num=4", "--budgets=20:10,4:2",

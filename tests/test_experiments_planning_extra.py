@@ -1,47 +1,22 @@
-"""End-to-end runs of compare_planners.py and region_goal.py on one tiny dataset and run.
+"""End-to-end runs of compare_planners.py, region_goal.py and search_budget.py on the
+tiny dataset and tiny run of conftest.py.
 
-Both launchers run as subprocesses exactly as a user types them (the helpers and the
-tiny dataset fixture are test_experiments.py's). One tiny run serves both: an
+The launchers run as subprocesses exactly as a user types them. The run is an
 initialised C4 net of tiny width saved as a run's best checkpoint in-process (the
-train launcher has its own tests; training it here would only add a minute of
-compiling to two launchers that read a checkpoint).
+train launcher has its own tests; these launchers only read a checkpoint).
 """
 
-import dataclasses
 import json
 
 import jax
 import numpy as np
 import pytest
 
-from emdjax import configs
-from emdjax.data import voxel
-from emdjax.model import emd
-from emdjax.train import checkpoint
-
-from test_experiments import TINY_MODEL, _csv_rows, _run, tiny_data  # noqa: F401  pylint: disable=unused-import
+from conftest import csv_rows as _csv_rows, run_launcher as _run, save_run as _save_run
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-  run = str(tmp_path_factory.mktemp("runs") / "C4")
-  exp = configs.experiment("C4")
-  features = tuple(int(f) for f in TINY_MODEL[0].split("=")[1].split(","))
-  # The voxel subdivision the trainer picks for the tiny dataset's 5 x 5 grid (0.35 m).
-  exp = dataclasses.replace(
-      exp, model=dataclasses.replace(exp.model, features=features),
-      voxel=dataclasses.replace(exp.voxel, subdivide=voxel.subdivision_for(0.35, exp.voxel)))
-  return _save_run(run, exp, emd.init(jax.random.key(0), exp.model))
-
-
-def _save_run(run: str, exp, params) -> str:
-  """``params`` saved as the best checkpoint of a run of ``exp`` in ``run``."""
-  checkpoint.save(run, "best", 0, {"params": params}, {
-      "experiment": exp.name, "config": dataclasses.asdict(exp), "seed": 0, "step": 0})
-  return run
-
-
-def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):  # noqa: F811
+@pytest.mark.slow
+def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):
   out = tmp_path / "results"
   args = [f"--data={tiny_data}", f"--runs={tiny_run}", "--splits=test", "--per_kind=1",
           "--kinds=1-0,1-2", "--population=8", "--iterations=3", "--num_elites=2",
@@ -59,13 +34,17 @@ def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):  # no
     for kind in ("1-0", "1-2", "all"):
       r = by[(name, kind)]
       assert 0.0 <= float(r[3]) <= 1.0
-      assert float(r[6]) > 0 and float(r[7]) > 0  # timed after compiling, non-zero
+      assert float(r[6]) >= 0 and float(r[7]) >= 0  # printed rounded
   # Sampling spends exactly population x rounds forward evaluations per plan.
   assert by[("C4 CEM", "1-0")][8] == "24 fwd"
   evals, kind = by[("C4 iRprop-", "1-0")][8].split()
   assert kind == "fwd+bwd" and 10 <= int(evals) <= 1000 and int(evals) % 10 == 0
   res = json.load(open(out / "compare_planners.json"))["results"]["test"]
   assert len(res["C4 CEM"]["1-2"]["round_seconds"]) == 1  # one timed plan per round
+  for name in ("C4 iRprop-", "C4 CEM", "C4 random shooting"):
+    for kind in ("1-0", "1-2"):  # timed after compiling: at full precision, non-zero
+      assert res[name][kind]["plan_seconds_per_task"] > 0
+      assert all(t > 0 for t in res[name][kind]["round_seconds"])
   # Per-task errors are kept, so compare_rows.py can pair two planners task by task.
   for row in ("C4 CEM", "C4 iRprop-", "do nothing"):
     cell = res[row]["1-0"]
@@ -92,7 +71,8 @@ def test_compare_planners_writes_the_table(tiny_data, tiny_run, tmp_path):  # no
   assert {r[1] for r in _csv_rows(out / "grasp_r.csv")[1:]} == {"C4 iRprop- +grasp r=2cm"}
 
 
-def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_path):  # noqa: F811
+@pytest.mark.slow
+def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_path):
   out = tmp_path / "region"
   _run("region_goal.py", f"--data={tiny_data}", f"--runs={tiny_run}", "--regions=left",
        "--steps=1", "--num_instances=2", "--max_iterations=3", f"--out={out}")
@@ -132,7 +112,7 @@ def test_region_goal_launcher_writes_scores_and_figure(tiny_data, tiny_run, tmp_
     assert not (tmp_path / "region_bad").exists()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def lively_run(tmp_path_factory, tiny_run):
   """tiny_run with E's and M's weights scaled up: at the paper's init a tiny net's
   discretized latents are all 0, and so is every plan's loss."""
@@ -143,7 +123,8 @@ def lively_run(tmp_path_factory, tiny_run):
   return _save_run(str(tmp_path_factory.mktemp("runs") / "C4_lively"), exp, params)
 
 
-def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_run, tmp_path):  # noqa: F811
+@pytest.mark.slow
+def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_run, tmp_path):
   out = tmp_path / "budget"
   args = [f"--data={tiny_data}", f"--run={lively_run}", "--splits=test", "--per_kind=1",
           "--kinds=1-0,2-0", "--budgets=10x6,10x2,3x6,10X6p1r0.5", "--time_plans=1", f"--out={out}"]
@@ -159,7 +140,7 @@ def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_
     assert by[(k, "10x6")][4:7] == ["1.0000", "0.000", "1.00"]
   for k in ("1-0", "2-0"):
     assert float(by[(k, "10x6")][7]) == 6 and float(by[(k, "10x2")][7]) == 2
-    assert float(by[(k, "10x6")][9]) > 0  # timed
+    assert float(by[(k, "10x6")][9]) >= 0  # printed rounded
   # A FLOP count grows with the iterations (and the plan length).
   assert float(by[("1-0", "10x6")][8]) > float(by[("1-0", "10x2")][8])
   assert float(by[("2-0", "10x6")][8]) > float(by[("1-0", "10x6")][8])
@@ -174,6 +155,7 @@ def test_search_budget_launcher_compares_budgets_task_by_task(tiny_data, lively_
       assert np.all(np.asarray(res[k][short]["losses"]) >= ref)
       assert res[k][short]["ratio"] >= 1.0
     assert 2 <= res[k]["10x6p1r0.5"]["iterations"] <= 6
+    assert res[k]["10x6"]["ms"] > 0  # timed, at full precision
   with pytest.raises(AssertionError, match="refusing to overwrite"):
     _run("search_budget.py", *args)
   bad = _run("search_budget.py", *args[:-2], "--budgets=10x6,ten", f"--out={tmp_path / 'b'}",

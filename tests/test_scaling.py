@@ -1,7 +1,7 @@
 """The weak-scaling launcher (experiments/scaling.py) on two fake CPU devices.
 
 It runs as a subprocess, as a user types it (``--fake_cpu_devices`` must act before
-JAX is imported); the checks are on the structure of the JSON it writes, not on
+JAX starts a backend); the checks are on the structure of the JSON it writes, not on
 speed (two fake devices share this machine's cores).
 """
 
@@ -10,6 +10,8 @@ import math
 import os
 import subprocess
 import sys
+
+import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "experiments", "scaling.py")
@@ -25,6 +27,7 @@ def _run(*args, timeout=300):
                         text=True, timeout=timeout, env={**env, "JAX_PLATFORMS": "cpu"})
 
 
+@pytest.mark.slow
 def test_scaling_rows_and_bad_counts(tmp_path):
   out = tmp_path / "scaling.json"
   proc = _run("--fake_cpu_devices=2", "--counts=1,2", *TINY, f"--out={out}")
