@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 
 from emdjax.model import emd
-from emdjax.model.config import ModelConfig
 from emdjax.train import checkpoint
 
-TINY = ModelConfig(features=(4, 4, 4, 4, 4, 8), voxel_shape=(8, 8, 4), m_layers=3)
+from conftest import TINY_MODEL as TINY
 
 
 def _meta(cfg, step):

@@ -13,6 +13,8 @@ from emdjax.model import emd, layers
 from emdjax.model.config import ModelConfig
 from emdjax.train import losses, trainer
 
+from conftest import TINY_MODEL
+
 TINY = ModelConfig(features=(4, 4, 4, 4, 4, 8), voxel_shape=(8, 8, 4), m_layers=4)
 # Larger weights than the paper's init, so that the outputs are far from zero (at
 # init they are ~1e-8 and any two dtypes agree) and the comparison means something.
@@ -109,6 +111,7 @@ def test_bf16_forward_is_close_to_float32_and_not_equal(impl):
   assert abs(loss(f32) - loss(bf16)) < 5e-4
 
 
+@pytest.mark.slow
 def test_bf16_gradient_signs_agree():
   # The Manhattan update reads sign(grad) only. Paper init; the GEMM convolutions ("auto"
   # on CPUs and GPUs; the xla path's dtypes are checked above, each compile costs ~7 s).
@@ -127,9 +130,10 @@ def test_bf16_gradient_signs_agree():
     assert used.sum() > 500 and np.mean(s32[used] == s16[used]) > 0.97
 
 
+@pytest.mark.slow
 def test_bf16_training_reduces_the_loss():
   # C4's Manhattan steps on one fixed batch: a sheet moved by one voxel.
-  cfg = _bf16(ModelConfig(features=(4, 4, 8, 8, 8, 16), voxel_shape=(8, 8, 4), m_layers=3))
+  cfg = _bf16(TINY_MODEL)
   train = dataclasses.replace(configs.experiment("C4").train, learning_rate=3e-3)
   sheet = jnp.zeros((8, 8, 4)).at[:3, :3, 0].set(1.0)
   move = jax.random.randint(jax.random.key(0), (16, 2), -1, 2)

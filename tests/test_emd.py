@@ -207,6 +207,7 @@ def test_jit_compiles_once():
   assert len(traces) == 1
 
 
+@pytest.mark.slow
 def test_chain_gradients_float64():
   with jax.enable_x64(True):
     cfg = dataclasses.replace(TINY, discretize=False)
@@ -219,7 +220,7 @@ def test_chain_gradients_float64():
     def loss(params, actions):
       return jnp.mean((emd.predict(params, voxels, actions, cfg) - target) ** 2)
 
-    jax.test_util.check_grads(loss, (params, actions), order=1, modes=("rev",),
+    jax.test_util.check_grads(jax.jit(loss), (params, actions), order=1, modes=("rev",),
                               atol=1e-6, rtol=1e-4)
 
 
@@ -253,8 +254,9 @@ def test_make_model_equal_for_equal_configs():
   assert a != emd.make_model(ModelConfig(discretize=False))
 
 
-@pytest.mark.parametrize("name,dtype", [("C4", "float32"), ("C0", "float32"),
-                                        ("C1", "float32"), ("C4", "bfloat16")])
+@pytest.mark.parametrize("name,dtype", [
+    ("C4", "float32"), ("C0", "float32"), ("C1", "float32"),
+    pytest.param("C4", "bfloat16", marks=pytest.mark.slow)])
 def test_prepare_gives_the_same_manipulation_and_action_gradient(name, dtype):
   base = configs.experiment(name).model
   cfg = dataclasses.replace(TINY, action_every_layer=base.action_every_layer,

@@ -2,6 +2,7 @@
 
 import csv
 import os
+import re
 
 import numpy as np
 import pytest
@@ -30,12 +31,69 @@ def test_summarize():
     metrics.summarize([1.0, float("nan")])
 
 
-def test_paper_numbers_transcribed():
-  assert paper.TABLE3["test"]["C4"]["mse"]["pred"] == (0.0107, 0.0047)
-  assert paper.TABLE3["train"]["C6"]["binary"]["rec_before"] == (0.00198, 0.0019)
-  assert paper.TABLE4["test"]["C4"]["3-0"] == {"mean": 0.0236, "std": 0.0063, "median": 0.0226}
-  assert paper.TABLE4["train"]["C4-occ"]["1-0"]["mean"] == 0.0131
-  assert paper.TABLE5["C4"][3] == (2.30, 0.52)
+def _paper_tables() -> dict[str, list[list[str]]]:
+  """Tables 3-6 as printed in the paper's text (tests/paper_tables.md): per table, its
+  rows as tab-separated cells, markup and the brackets around numbers removed."""
+  with open(os.path.join(os.path.dirname(__file__), "paper_tables.md")) as f:
+    text = f.read()
+  tables, name = {}, None
+  for line in text.splitlines():
+    m = re.match(r"\*\*TABLE (\d)", line)
+    if m:
+      name = m.group(1)
+      tables[name] = []
+    elif name and line.strip():
+      cells = [re.sub(r"</?b>|\$|\\", "", c).strip() for c in line.split("\t")]
+      tables[name].append([re.sub(r"^\((.*)\)$", r"\1", c) for c in cells])
+  return tables
+
+
+def _numbers(cells):
+  """The numbers of a row's cells: 'x (y)' -> x, y; '1.85s (0.039)' -> 1.85, 0.039."""
+  return [float(x) for c in cells for x in re.findall(r"\d+\.\d+", c)]
+
+
+def test_paper_numbers_match_the_papers_text():
+  tables = _paper_tables()
+  # Table 3: per configuration an MSE row then a binary row of (mean, std) x 3 pathways.
+  split, seen = None, 0
+  for row in tables["3"]:
+    if row[0] in ("TEST SET", "TRAINING SET"):
+      split = {"TEST SET": "test", "TRAINING SET": "train"}[row[0]]
+      continue
+    if row[0].startswith("C"):
+      config = row[0]
+    if row[2] not in ("MSE", "binary"):
+      continue
+    measure = row[2].lower()
+    got = [x for p in paper.PATHWAYS for x in paper.TABLE3[split][config][measure][p]]
+    assert got == _numbers(row[3:]), (split, config, measure)
+    seen += 1
+  assert seen == 2 * 2 * 8
+  # Table 4 (and Table 6 as C4-occ): mu, sigma, M rows per configuration, 6 kinds each.
+  split, seen = None, 0
+  stat = {"\\mu": "mean", "mu": "mean", "\\sigma": "std", "sigma": "std", "M": "median"}
+  for table in ("4", "6"):
+    for row in tables[table]:
+      head = " ".join(row[:2])
+      if "Test set" in head or "Training set" in head:
+        split = "test" if "Test set" in head else "train"
+      if table == "4" and row[0].startswith("C"):
+        config = row[0]
+      elif table == "6":
+        config = "C4-occ"
+      names = [c for c in row[:3] if c in stat]
+      if not names:
+        continue
+      got = [paper.TABLE4[split][config][k][stat[names[0]]] for k in paper.KINDS]
+      assert got == _numbers(row[-6:]), (table, split, config, names[0])
+      seen += 1
+  assert seen == 3 * 2 * 6 + 3 * 2
+  # Table 5: (mean, std) per plan length.
+  rows = [r for r in tables["5"] if r[0] in paper.TABLE5]
+  assert [r[0] for r in rows] == list(paper.TABLE5)
+  for r in rows:
+    assert [x for n in (1, 2, 3) for x in paper.TABLE5[r[0]][n]] == _numbers(r[2:]), r[0]
   for split in ("test", "train"):
     assert set(paper.TABLE3[split]) == {f"C{i}" for i in range(8)}
     for row in paper.TABLE4[split].values():

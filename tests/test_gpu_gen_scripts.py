@@ -29,21 +29,27 @@ def _env(tmp_path, **kw):
   return {**os.environ, "PATH": path, "HOME": str(tmp_path / "home"), **kw}
 
 
+# The collector waits for the probe at most this long; the probe's tiny generation
+# takes seconds, so only a hung probe reaches it (on a loaded machine too).
+WAIT_S = 1200
+
+
 def _run(script, env):
   return subprocess.run(["bash", os.path.join(ROOT, "scripts", script)], env=env,
-                        capture_output=True, text=True, timeout=300)
+                        capture_output=True, text=True, timeout=WAIT_S + 300)
 
 
+@pytest.mark.slow
 def test_probe_packs_and_collect_brings_it_home(tmp_path):
   (tmp_path / "home").mkdir()
   work, probe, pack, dest = (str(tmp_path / n) for n in ("gen", "genout", "genpack", "out"))
   pid = tmp_path / "probe.pid"
-  env = _env(tmp_path, GEN_LIMIT_S="200", BATCH="4", WORK=work, DEST=probe,
+  env = _env(tmp_path, GEN_LIMIT_S=str(WAIT_S), BATCH="4", WORK=work, DEST=probe,
              PACK_DEST=pack, GEN_FLAGS=GEN)
   p = subprocess.Popen(["bash", os.path.join(ROOT, "scripts", "gpu_gen_probe.sh")], env=env,
                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
   pid.write_text(str(p.pid))
-  out = _run("gpu_gen_collect.sh", _env(tmp_path, WAIT_S="200", WORK=work, PROBE_DEST=probe,
+  out = _run("gpu_gen_collect.sh", _env(tmp_path, WAIT_S=str(WAIT_S), WORK=work, PROBE_DEST=probe,
                                          PACK_DEST=pack, DEST=dest, PID_FILE=str(pid)))
   probe_out = p.communicate(timeout=60)[0]
   assert p.returncode == 0, probe_out
@@ -116,6 +122,7 @@ def test_tar_pieces_splits_at_15_mib_and_drops_stale_pieces(tmp_path):
     assert t.extractfile("data/blob.bin").read() == payload
 
 
+@pytest.mark.slow
 def test_train_packed_brings_table3_and_checkpoint_home(tmp_path):
   # scripts/gpu_train_packed.sh on a tiny packed dataset and a tiny model: what comes
   # home is one results tarball (with Table 3 in range) and checkpoint pieces that load.

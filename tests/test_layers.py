@@ -194,8 +194,8 @@ def test_gemm_conv_gradients_equal_xla():
 
 
 def _phase_weight_einsum(kernel, factors):
-  """The GEMM weight of up_conv_gemm as the einsum with the 0/1 tables (its build
-  before session 26)."""
+  """The GEMM weight of up_conv_gemm as the einsum with the 0/1 tables (a second,
+  independent build of it)."""
   (_, tx), (_, ty), (_, tz) = (layers._axis_table(f) for f in factors)
   w = jnp.einsum("api,bqj,crk,ijkCF->cbaCpqrF", tx, ty, tz, kernel)
   return w.reshape(-1, int(np.prod(factors)) * kernel.shape[-1])

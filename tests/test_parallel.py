@@ -199,6 +199,7 @@ print("plan ok")
 """
 
 
+@pytest.mark.slow
 def test_plan_batch_sharded_over_four_devices_equals_one_device():
   assert "plan ok" in _run_with_fake_devices(_PLAN_CHECK)
 
@@ -294,6 +295,7 @@ print("train ok")
 """
 
 
+@pytest.mark.slow
 def test_seeds_trained_side_by_side_equal_separate_runs():
   assert "train ok" in _run_with_fake_devices(_TRAIN_CHECK, timeout=400)
 
@@ -311,12 +313,12 @@ def test_train_seeds_refuses_bad_seeds_and_workdirs(tmp_path):
     multi.train_seeds(e, [-1], *args, [str(tmp_path / "a")])
 
 
+@pytest.mark.slow
 def test_multi_seed_steps_with_flat_params_equal_the_tree():
   # Each seed's parameters raveled inside the vmapped steps (what GPUs run by default)
   # give the same numbers as the tree (the CPU's default).
-  from emdjax.model.config import ModelConfig  # pylint: disable=g-import-not-at-top
   from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
-  tiny = ModelConfig(features=(4, 4, 8, 8, 8, 16), voxel_shape=(8, 8, 4), m_layers=3)
+  from conftest import TINY_MODEL as tiny  # pylint: disable=g-import-not-at-top
   e = configs.experiment("C4")
   sheet = jax.numpy.zeros(tiny.voxel_shape).at[:3, :3, 0].set(1.0)
 

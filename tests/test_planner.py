@@ -13,6 +13,8 @@ from emdjax.model.config import ModelConfig
 from emdjax.plan import planner
 from emdjax.plan.config import PlanConfig
 
+from conftest import TINY_MODEL
+
 VOX = (32, 32, 16)
 L = 16  # toy latent size
 
@@ -370,12 +372,13 @@ def test_forward_grad_mode_in_plan_batch_and_plan_auto():
 
 
 def _real_model_task(seed):
-  """A small real E M D (discretization on), its parameters, random start and goal."""
+  """The tests' tiny real E M D (discretization on), its parameters, random start and
+  goal."""
   from emdjax.model import emd  # pylint: disable=g-import-not-at-top
-  cfg = ModelConfig(features=(2, 2, 4, 4, 4, 8), m_layers=3)
+  cfg = TINY_MODEL
   rng = np.random.default_rng(seed)
-  start = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
-  goal = jnp.asarray(rng.random((32, 32, 16)) < 0.1, jnp.float32)
+  start = jnp.asarray(rng.random(cfg.voxel_shape) < 0.1, jnp.float32)
+  goal = jnp.asarray(rng.random(cfg.voxel_shape) < 0.1, jnp.float32)
   return emd.make_model(cfg), emd.init(jax.random.key(0), cfg), start, goal
 
 
@@ -391,8 +394,8 @@ def test_forward_grad_mode_through_the_real_model():
       c = model.manipulate(params, c, a[t])
     return jnp.mean((c - cg) ** 2)
 
-  v_rev, g_rev = jax.value_and_grad(loss)(actions)
-  v_fwd, g_fwd = planner.value_and_forward_grad(loss)(actions)
+  v_rev, g_rev = jax.jit(jax.value_and_grad(loss))(actions)
+  v_fwd, g_fwd = jax.jit(planner.value_and_forward_grad(loss))(actions)
   np.testing.assert_allclose(v_fwd, v_rev, rtol=1e-6)
   np.testing.assert_allclose(g_fwd, g_rev, rtol=1e-3, atol=1e-7)
   assert float(jnp.abs(g_rev).max()) > 0
@@ -440,8 +443,17 @@ class TestBadInput:
     with pytest.raises(ValueError, match="goal must have a boolean, integer or real"):
       self._plan(goal_voxels=self.goal.astype(np.complex64))
 
-  def test_integer_and_bool_voxels_accepted(self):
-    self._plan(start_voxels=self.start > 0.5, goal_voxels=(self.goal > 0.5).astype(np.int32))
+  def test_integer_and_bool_voxels_plan_as_their_float_values(self):
+    start, goal = self.start > 0, self.goal > 0  # the toy latents: signs
+    assert start.any() and goal.any() and (start != goal).any()
+    ref = self._plan(start_voxels=start.astype(np.float32), goal_voxels=goal.astype(np.float32))
+    got = self._plan(start_voxels=start, goal_voxels=goal.astype(np.int32))
+    assert int(got.iterations) == int(ref.iterations)
+    np.testing.assert_array_equal(got.plan, ref.plan)
+    np.testing.assert_array_equal(got.losses, ref.losses)
+    # A plan from other voxels differs: the comparison can tell inputs apart.
+    other = self._plan(start_voxels=goal.astype(np.float32), goal_voxels=goal.astype(np.float32))
+    assert not np.array_equal(other.losses, ref.losses)
 
   def test_non_finite(self):
     bad = self.goal.copy()

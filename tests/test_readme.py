@@ -5,6 +5,8 @@ import io
 import os
 import re
 
+import pytest
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -17,6 +19,7 @@ def _block(title: str) -> str:
   return blocks[0]
 
 
+@pytest.mark.slow
 def test_readme_jax_block_runs_and_prints_a_plan():
   out = io.StringIO()
   with contextlib.redirect_stdout(out):

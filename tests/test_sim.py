@@ -192,6 +192,7 @@ def test_grasp_between_vertices_folds_the_corner(tiny_sim):
   assert not off.simulate(flat[None], act).grasped[0]
 
 
+@pytest.mark.slow
 def test_one_corner_fold_reaches_target_and_stays(cpu_sim):
   flat = cloth.flat_vertices(CFG)
   action = np.array([[-0.7, -0.7, -0.7, -0.7, 0.7, 0.7]])  # corner to the centre
@@ -209,6 +210,7 @@ def test_one_corner_fold_reaches_target_and_stays(cpu_sim):
   np.testing.assert_allclose(nxt, v - [0.7, 0.7, 0], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_two_corner_half_fold_halves_area(cpu_sim):
   flat = cloth.flat_vertices(CFG)
   n = CFG.grid

@@ -49,12 +49,15 @@ def test_failure_examples_grasp_nothing_in_the_simulator(grid):
   mask = manip.grasp_mask(np.broadcast_to(flat, (256,) + flat.shape).astype(np.float64),
                           acts, config.pick_radius, config.snap_radius)
   assert not mask.any()
-  # With a pick radius whose snap reach exceeds the failure radius, some would grasp,
-  # and the check refuses the pair.
-  wide = SimConfig(grid=grid, pick_radius=0.04)
-  if wide.grasp_reach > ac.off_cloth_radius:
-    with pytest.raises(ValueError, match="off_cloth_radius"):
-      augment.check_failure_radius(ac, wide.grasp_reach)
+  # With a pick radius whose reach exceeds the failure radius, some would grasp, and
+  # the check refuses the pair.
+  wide = SimConfig(grid=grid, pick_radius=0.06)
+  assert wide.grasp_reach > ac.off_cloth_radius
+  mask = manip.grasp_mask(np.broadcast_to(flat, (256,) + flat.shape).astype(np.float64),
+                          acts, wide.pick_radius, wide.snap_radius)
+  assert mask.any()
+  with pytest.raises(ValueError, match="off_cloth_radius"):
+    augment.check_failure_radius(ac, wide.grasp_reach)
 
 
 def test_grasp_reach():

@@ -12,11 +12,10 @@ import pytest
 
 from emdjax import configs
 from emdjax.model import emd
-from emdjax.model.config import ModelConfig
 from emdjax.train import checkpoint, trainer
 from emdjax.train import losses as losses_lib
 
-TINY = ModelConfig(features=(4, 4, 8, 8, 8, 16), voxel_shape=(8, 8, 4), m_layers=3)
+from conftest import TINY_MODEL as TINY
 
 
 class Batch(NamedTuple):
@@ -56,6 +55,7 @@ def _experiment(name="C4", **train):
   return dataclasses.replace(e, model=TINY, train=dataclasses.replace(e.train, **{**base, **train}))
 
 
+@pytest.mark.slow
 def test_tiny_model_learns(tmp_path):
   e = _experiment(num_steps=200, eval_every=100, log_every=50, checkpoint_every=200,
                   steps_per_call=50, learning_rate=3e-3)
@@ -73,6 +73,7 @@ def test_tiny_model_learns(tmp_path):
   assert meta["step"] == summary["best_step"] and meta["experiment"] == "C4"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["C4", "C6"])
 def test_resume_equals_uninterrupted(tmp_path, name):
   full = _experiment(name, num_steps=20)
@@ -101,19 +102,22 @@ def test_plateau_halves_learning_rate(tmp_path):
   evals = [json.loads(l) for l in open(tmp_path / "metrics.jsonl")]
   evals = [r for r in evals if "val_loss_s" in r]
   lrs = [r["learning_rate"] for r in evals]
-  # Whenever two evaluations in a row fail to improve, the rate halves.
-  streak, lr = 0, 0.3
+  # Whenever two evaluations in a row fail to improve on the best so far (the running
+  # minimum of the logged validation losses), the rate halves.
+  streak, lr, best = 0, 0.3, np.inf
   for r in evals:
-    if r["val_loss_s"] == r["best_val_loss_s"]:
-      streak = 0
+    if r["val_loss_s"] < best:
+      best, streak = r["val_loss_s"], 0
     else:
       streak += 1
       if streak == 2:
         lr, streak = lr / 2, 0
+    assert r["best_val_loss_s"] == best
     np.testing.assert_allclose(r["learning_rate"], lr, rtol=1e-6)
   assert min(lrs) < 0.3
 
 
+@pytest.mark.slow
 def test_other_configuration_in_workdir_is_an_error(tmp_path):
   trainer.train(_experiment(num_steps=10), sheet_sample, SHEET, VAL, str(tmp_path),
                 progress=False)
@@ -151,11 +155,33 @@ def test_sgd_optimizer_for_c7():
   e = _experiment("C7")
   state = trainer.init_state(TINY, e.train)
   assert trainer.learning_rate(state) == pytest.approx(1e-3)
+  params = jax.tree.map(np.asarray, state.params)  # the step donates its input
+  batch = sheet_sample(SHEET, jax.random.key(0))
   step = trainer.make_train_step(TINY, e.train)
-  new, _ = step(state, sheet_sample(SHEET, jax.random.key(0)))
+  new, _ = step(state, batch)
   assert int(new.step) == 1
 
+  # SGD on the batch-mean losses: E and D descend loss_s, M descends loss_s + loss_c.
+  def mean_loss(fn):
+    return lambda p: jnp.mean(jax.vmap(lambda s, a, t: fn(p, s, a, t, TINY))(
+        batch.s_before, batch.action, batch.s_after))
+  g_s = jax.jit(jax.grad(mean_loss(losses_lib.loss_s)))(params)
+  g_c = jax.jit(jax.grad(mean_loss(losses_lib.loss_c)))(params)
+  for module in ("encoder", "manipulator", "decoder"):
+    grad = g_s[module]
+    if module == "manipulator":
+      grad = jax.tree.map(jnp.add, grad, g_c[module])
+    want = jax.tree.map(lambda p, g: p - 1e-3 * g, params[module], grad)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8),
+                 new.params[module], want)
+  # The step moved the parameters by more than float rounding, and not by signs
+  # (the Manhattan rule moves every leaf by exactly the learning rate).
+  moved = np.concatenate([np.abs(np.ravel(a) - np.ravel(b)) for a, b in zip(
+      jax.tree.leaves(new.params), jax.tree.leaves(params))])
+  assert moved.max() > 1e-6 and not np.allclose(moved[moved > 0], 1e-3)
 
+
+@pytest.mark.slow
 def test_time_limit_stops_cleanly_and_resumes(tmp_path):
   # A zero time limit stops after the first call: validated, checkpointed, resumable.
   e = _experiment(num_steps=20, eval_every=20, checkpoint_every=20)
@@ -168,6 +194,7 @@ def test_time_limit_stops_cleanly_and_resumes(tmp_path):
   assert summary["step"] == 20 and not summary["stopped_early"]
 
 
+@pytest.mark.slow
 def test_scan_unroll_gives_the_same_numbers(tmp_path):
   a = _experiment(num_steps=10)
   b = _experiment(num_steps=10, scan_unroll=5)
@@ -178,6 +205,7 @@ def test_scan_unroll_gives_the_same_numbers(tmp_path):
   jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=1e-6), pa, pb)
 
 
+@pytest.mark.slow
 def test_sample_ahead_draws_the_same_batches_and_numbers():
   # 7 steps in blocks of 3 (two blocks and a remainder of one) against sampling
   # inside each step: the same keys, so the same batches, losses and parameters.
@@ -216,7 +244,9 @@ def _seven_steps(e, state0, *variants):
   return out
 
 
-@pytest.mark.parametrize("name,ahead", [("C4", 0), ("C4", 3), ("C6", 0), ("C7", 3)])
+@pytest.mark.parametrize("name,ahead", [
+    ("C4", 0), pytest.param("C4", 3, marks=pytest.mark.slow),
+    pytest.param("C6", 0, marks=pytest.mark.slow), pytest.param("C7", 3, marks=pytest.mark.slow)])
 def test_flat_params_give_the_same_numbers(name, ahead):
   # The steps carry one flat parameter vector: the same losses and parameters,
   # returned as the usual tree; bit for bit with the Manhattan rules (sign updates),
@@ -302,6 +332,7 @@ def test_flat_params_carry_m_stacked_padded_out_by_in_and_view_it_back(every, fo
                              emd.manipulate(params, latent, action, e.model), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_fold_biases_gives_the_same_gradients_and_close_training():
   # M's biases folded into its stacked kernels: each bias gradient is that row of
   # the kernel's gradient, the same numbers up to float summation order; 7 steps of
