@@ -9,8 +9,8 @@
 # PACK_DEST: where a generation that finished (rc 0) is packed as the float16 copy of
 # <= 15 MiB files that can travel home (experiments/pack_dataset.py; 23 MB for the
 # default dataset); unpack it here with `pack_dataset.py --unpack`.
-# GEN_FLAGS adds generate_data.py flags, e.g. the cheaper solver budget that session 13
-# proposes for the 10-minute goal: GEN_FLAGS="--solver_iterations=10 --ls_iterations=5"
+# GEN_FLAGS adds generate_data.py flags, e.g. the cheaper solver budget proposed for the
+# 10-minute goal: GEN_FLAGS="--solver_iterations=10 --ls_iterations=5"
 # (the carried cache then misses the line-search kernel, specialised on its count).
 # Needs mujoco, mujoco-mjx and warp importable (PYTHONPATH=$HOME/gpusite after the
 # carried site's install.sh calls).

@@ -29,7 +29,7 @@ rm -rf "$tmp/site/warp/tests" "$tmp/site/warp/examples"
 rm -rf .gpusite && mkdir -p .gpusite
 tar cf - -C "$tmp/site" . | xz -T0 -6 > "$tmp/site.tar.xz"
 # As few pieces as PIECE_MB allows, of equal size: the working tree grows with the
-# committed results (3.5 MB by session 19), and a 61 + 48 MiB split left the first
+# committed results (3.5 MB of them), and a 61 + 48 MiB split left the first
 # call 64 MiB over-full. Two 54 MiB halves leave ~10 MiB for the tree and a cache.
 total=$(stat -c %s "$tmp/site.tar.xz")
 max=$(( ${PIECE_MB:-61} * 1048576 ))

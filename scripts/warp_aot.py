@@ -21,7 +21,7 @@ on the GPU is checked there: Warp logs "(cached)" or "(compiled)" per module.
   python scripts/warp_aot.py --out=.warpcache --arch=90   # H100 and H200: sm_90
 
 Module identities were the same under Python 3.11 (this venv) and 3.12 with the GPU
-machine's own wheels (BUILD_NOTES.md, session 7); the output tree is reused, and only
+machine's own wheels (measured; BUILD_NOTES.md); the output tree is reused, and only
 this run's modules are packed.
 """
 

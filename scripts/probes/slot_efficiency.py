@@ -5,17 +5,17 @@ step count (move + settle). For a round of W worlds on S slots this prints the s
 of slot-steps that step a live manipulation when the round runs as
 
 * random batches of S (each batch runs to its longest manipulation),
-* batches of S sorted by duration (the generator before session 4),
-* refilled slots (``MjxSimulator`` since session 4): longest first, a slot takes the
+* batches of S sorted by duration,
+* refilled slots (``MjxSimulator``'s scheduler): longest first, a slot takes the
   next manipulation at the end of the chunk (one frame of steps) it finished in.
 
 Then, for whole pools of 3-manipulation sequences with redraws (each manipulation
 fails the rest check with probability ``p``; a failed sequence starts over from flat),
 the busy share when the pool runs
 
-* in rounds (the generator until session 5): manipulation j of every live sequence in
+* in rounds: manipulation j of every live sequence in
   one refilled call, then j + 1, then the failed sequences again in a new pass,
-* streamed (``MjxSimulator.stream``, session 6): a freed slot takes the next ready
+* streamed (``MjxSimulator.stream``, the generator's schedule): a freed slot takes the next ready
   manipulation of any sequence, in pool order.
 
 A model of the schedule only: every slot-step counts the same, busy or idle.

@@ -1,5 +1,4 @@
-"""What the C4 training step asks of the device, per session-17 lever (BUILD_NOTES
-"Session 17"): for TrainConfig.merge_pullbacks on and off, the dot ops and top-level
+"""What the C4 training step asks of the device, per lever of the C4 step time: for TrainConfig.merge_pullbacks on and off, the dot ops and top-level
 fusions of one compiled step (batch 16, gemm convolutions) and how far its losses and
 gradients are from the two-pass ones (C4 at initialisation, random voxels); for
 AugmentConfig.candidate_search "loop" and "all", the while ops of the lowered sampler
