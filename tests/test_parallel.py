@@ -33,8 +33,9 @@ from emdjax.train import multi
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _run_with_fake_devices(code: str, count: int = 4, timeout: float = 240.0) -> str:
-  """Runs ``code`` in a fresh interpreter that sees ``count`` CPU devices."""
+def _run_with_fake_devices(code: str, count: int = 4, timeout: float = 1800.0) -> str:
+  """Runs ``code`` in a fresh interpreter that sees ``count`` CPU devices (``timeout``
+  only guards against a hang: on a shared 2-core machine a check can take minutes)."""
   env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={count}",
          "JAX_PLATFORMS": "cpu",
          "PYTHONPATH": os.pathsep.join([ROOT, os.path.join(ROOT, "tests")])}
@@ -297,7 +298,7 @@ print("train ok")
 
 @pytest.mark.slow
 def test_seeds_trained_side_by_side_equal_separate_runs():
-  assert "train ok" in _run_with_fake_devices(_TRAIN_CHECK, timeout=400)
+  assert "train ok" in _run_with_fake_devices(_TRAIN_CHECK)
 
 
 def test_train_seeds_refuses_bad_seeds_and_workdirs(tmp_path):

@@ -21,7 +21,7 @@ TINY = ["--features=2,2,2,2,2,4", "--voxels=8,8,4", "--m_layers=2", "--tasks=2",
         "--repeats=1"]
 
 
-def _run(*args, timeout=300):
+def _run(*args, timeout=1800):  # a hang guard: minutes on a shared 2-core machine
   env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
   return subprocess.run([sys.executable, SCRIPT, *args], cwd=ROOT, capture_output=True,
                         text=True, timeout=timeout, env={**env, "JAX_PLATFORMS": "cpu"})
