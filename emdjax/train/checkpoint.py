@@ -126,7 +126,8 @@ def restore(workdir: str, kind: str, abstract: dict[str, Any], step: int | None 
   step = _pick(workdir, kind, step)
   metadata = load_metadata(workdir, kind, step)
   try:
-    args = {name: ocp.args.StandardRestore(tree) for name, tree in abstract.items()}
+    args = {name: ocp.args.StandardRestore(_on_this_device(tree))
+            for name, tree in abstract.items()}
     restored = _manager(workdir, kind, read_only=True).restore(
         step, args=ocp.args.Composite(**args))
     items = {name: restored[name] for name in abstract}
@@ -134,6 +135,16 @@ def restore(workdir: str, kind: str, abstract: dict[str, Any], step: int | None 
     raise ValueError(f"checkpoint {_directory(workdir, kind)}/{step} does not fit the "
                      f"requested configuration or is corrupt: {type(e).__name__}: {e}") from e
   return items, metadata
+
+
+def _on_this_device(tree):
+  """``tree`` with every leaf that names no sharding placed on this process's first
+  device, so that a checkpoint written on another platform (a GPU run restored on a
+  CPU) restores here instead of failing orbax's topology check."""
+  sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+  return jax.tree.map(
+      lambda x: x if getattr(x, "sharding", None) is not None else
+      jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
 
 
 def _pick(workdir: str, kind: str, step: int | None) -> int:
