@@ -1,0 +1,127 @@
+"""The cloth study: its measurements on a tiny cloth, its choice rule, its launcher."""
+
+import copy
+import importlib.util
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from emdjax.eval import cloth_study
+from emdjax.sim import backends
+from emdjax.sim.config import SimConfig
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _launcher():
+  spec = importlib.util.spec_from_file_location("cloth_study_launcher",
+                                                ROOT / "experiments" / "cloth_study.py")
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module
+
+
+def _result(spread, fold_cols=290, top=5, fall=0.144, corner=(-0.7, -0.7, 0.005), wall=10.0):
+  return {"spread": {"binary": {"mean": spread}, "wall_s": wall, "tasks": 10},
+          "folds": {"flat": {"columns": 576, "top_layer": 1},
+                    "half_fold_settled": {"columns": fold_cols, "top_layer": top},
+                    "drop": {"fall_s": fall, "corner_m": list(corner)}}}
+
+
+def test_choose_takes_the_most_repeatable_admissible_setting():
+  results = {"ref": _result(0.02), "calm": _result(0.001), "calmer_but_hump": _result(
+      0.0005, fold_cols=400), "honey": _result(0.0004, fall=0.3), "slow": _result(
+          0.0003, wall=20.0), "lands_elsewhere": _result(0.0002, corner=(-0.6, -0.7, 0.005))}
+  assert cloth_study.choose(results, "ref") == "calm"
+  ok = cloth_study.admissible(results["calmer_but_hump"], results["ref"])
+  assert ok == {"folds_flat": False, "falls": True, "cost": True}
+  assert not cloth_study.admissible(results["honey"], results["ref"])["falls"]
+  assert not cloth_study.admissible(results["slow"], results["ref"])["cost"]
+  assert not cloth_study.admissible(results["lands_elsewhere"], results["ref"])["falls"]
+
+
+def test_choose_falls_back_to_the_reference():
+  results = {"ref": _result(0.02), "hump": _result(0.001, fold_cols=400)}
+  assert cloth_study.choose(results, "ref") == "ref"
+  with pytest.raises(ValueError, match="reference 'missing'"):
+    cloth_study.choose(results, "missing")
+
+
+def test_choose_does_not_modify_results():
+  results = {"ref": _result(0.02), "calm": _result(0.001)}
+  before = copy.deepcopy(results)
+  cloth_study.choose(results, "ref")
+  assert results == before
+
+
+def test_spread_grows_with_the_perturbation():
+  # A 7 x 7 cloth: a 1 mm perturbation moves the outcome more than a 1e-12 m one.
+  config = SimConfig(grid=7)
+  sim = backends.make_simulator(config, "cpu")
+  small = cloth_study.perturbation_spread(sim, 3, seed=1, eps=1e-12)
+  large = cloth_study.perturbation_spread(sim, 3, seed=1, eps=1e-3)
+  assert small["tasks"] == 3 and small["diverged"] == 0
+  assert small["first_step_change"] > 0.01  # the manipulations move the cloth
+  assert large["vertex_rms_m"] > small["vertex_rms_m"]
+  assert large["vertex_rms_m"] > 1e-4
+  assert small["world_steps"] > 0 and small["world_steps_per_s"] > 0
+  with pytest.raises(ValueError, match="eps"):
+    cloth_study.perturbation_spread(sim, 3, eps=0.0)
+  with pytest.raises(ValueError, match="num"):
+    cloth_study.perturbation_spread(sim, 0)
+
+
+def test_fold_checks_half_fold_halves_the_tiny_cloth():
+  out = cloth_study.fold_checks(SimConfig(grid=7), extra_settle_s=0.2)
+  flat = out["flat"]["columns"]
+  for key in ("half_fold", "half_fold_settled"):
+    assert 0.4 * flat < out[key]["columns"] < 0.7 * flat, out
+  assert out["drop"]["fall_s"] is not None and 0.05 < out["drop"]["fall_s"] < 0.5
+  # The dropped corner lands near where it was lifted (it was not moved).
+  assert np.linalg.norm(np.subtract(out["drop"]["corner_m"][:2], [-0.7, -0.7])) < 0.05
+
+
+def test_velocity_damping_sets_the_vertex_joints():
+  from emdjax.sim import cloth
+  config = SimConfig(grid=5, velocity_damping=3.0)
+  model = cloth.build_model(config)
+  np.testing.assert_allclose(model.dof_damping, 3.0 * config.mass / 25)
+  assert np.all(cloth.build_model(SimConfig(grid=5)).dof_damping == 0)
+  with pytest.raises(ValueError, match="velocity_damping"):
+    SimConfig(velocity_damping=-1.0)
+
+
+def test_a_record_without_velocity_damping_means_none():
+  import dataclasses
+  d = dataclasses.asdict(SimConfig(velocity_damping=2.0))
+  del d["velocity_damping"]
+  assert SimConfig.from_dict(d).velocity_damping == 0.0
+
+
+def test_parse_setting():
+  launcher = _launcher()
+  assert launcher.parse_setting("default") == SimConfig()
+  c = launcher.parse_setting("damping=0.02,solver_iterations=100,selfcollide=false")
+  assert (c.damping, c.solver_iterations, c.selfcollide) == (0.02, 100, False)
+  assert launcher.label(c) == "damping=0.02, solver_iterations=100, selfcollide=False"
+  with pytest.raises(ValueError, match="field=value pairs"):
+    launcher.parse_setting("dampng=0.1")
+  with pytest.raises(ValueError, match="not a int"):
+    launcher.parse_setting("solver_iterations=many")
+  with pytest.raises(ValueError, match="damping"):
+    launcher.parse_setting("damping=-1")
+
+
+def test_launcher_refuses_a_bad_setting_at_once(tmp_path):
+  t = time.perf_counter()
+  proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "cloth_study.py"),
+                         "--setting=dampng=0.1", f"--out={tmp_path}"],
+                        capture_output=True, text=True, cwd=ROOT)
+  assert proc.returncode != 0
+  assert "dampng" in proc.stderr and "Traceback" not in proc.stderr
+  assert time.perf_counter() - t < 60
+  assert not list(tmp_path.iterdir())
