@@ -257,8 +257,10 @@ def test_benchmark_plan_task_writes_its_rows(tmp_path):
   assert all(iters[(g, 1)] == iters[(g, 3)] for g in ("reverse", "forward")), iters
   # The config's (the paper's) budget, with the patience of --plan_patience.
   assert {r["budget"] for r in rows} == {"10x100p1"}
-  # Forward mode counts (1 + 6 n) / 2 times the FLOPs of reverse mode per iteration.
-  assert single[1]["gflop_per_plan_max"] > 3 * single[0]["gflop_per_plan_max"]
+  # Forward mode counts (1 + 6 n) / 2 times reverse mode's FLOPs through M (n = 1:
+  # 3.5x); the start's and goal's encodings cost the same in both (tiny widths: 2.7x
+  # in all, measured). A benchmark that ignored the mode would report 1x.
+  assert single[1]["gflop_per_plan_max"] > 2.5 * single[0]["gflop_per_plan_max"]
 
 
 @pytest.mark.slow
