@@ -19,7 +19,9 @@ IFS=';' read -ra list <<< "$SETTINGS"
 for s in "${list[@]}"; do args+=("--setting=$s"); done
 workers=${WORKERS:-${#list[@]}}
 start=$(date +%s)
-python3 experiments/cloth_study.py "${args[@]}" --workers="$workers" ${STUDY_FLAGS:-} \
+# The study is C MuJoCo; its JAX work (voxelizing) stays on the CPU, so that its worker
+# processes do not each claim most of the GPU's memory.
+JAX_PLATFORMS=cpu python3 experiments/cloth_study.py "${args[@]}" --workers="$workers" ${STUDY_FLAGS:-} \
   --out="$WORK/results" --stem=cloth_study > "$WORK/results/cloth_study.log" 2>&1
 rc=$?
 echo "cloth study rc=$rc in $(( $(date +%s) - start ))s"
