@@ -1,12 +1,12 @@
 """What the tests share: one tiny model size, a tiny dataset and a tiny run built once
 per test process (pytest's session scope), and JAX's persistent compilation cache.
 
-The cache lives outside the checkout, in ``~/.cache/emdjax/jax_compilation_cache``
-(at most 2 GiB, least recently used entries go first), so a fresh clone on the same
-machine finds the programs an earlier run compiled; ``JAX_COMPILATION_CACHE_DIR`` set
-beforehand chooses another place. It is set before JAX is imported, so the launcher
-subprocesses the tests start inherit it. A program compiled once (by a test, a worker
-or an earlier run) is read back instead of compiled again.
+The cache lives outside the checkout, in ``~/.cache/emdjax/jax_compilation_cache``,
+so a fresh clone on the same machine finds the programs an earlier run compiled;
+``JAX_COMPILATION_CACHE_DIR`` set beforehand chooses another place. It is set before
+JAX is imported, so the launcher subprocesses the tests start inherit it. A program
+compiled once (by a test, a worker or an earlier run) is read back instead of
+compiled again.
 """
 
 import csv
@@ -21,7 +21,6 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(
     os.path.expanduser("~"), ".cache", "emdjax", "jax_compilation_cache"))
-os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(2 * 2**30))
 # Small programs too: most of the suite's compiles take well under JAX's default 1 s.
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
