@@ -144,11 +144,15 @@ def _figure(path, rows):
   plt.close(fig)
 
 
+def _outputs() -> list[str]:
+  """The .md, .csv, .json and .png files this run writes."""
+  return [os.path.join(_OUT.value, f"region_goal.{e}") for e in ("md", "csv", "json", "png")]
+
+
 def _checks():
   if not _RUNS.value:
     _cli.refuse("--runs must name a trained run directory")
-  _cli.new_outputs([os.path.join(_OUT.value, f"region_goal.{e}")
-                    for e in ("md", "csv", "json", "png")], _OVERWRITE.value)
+  _cli.new_outputs(_outputs(), _OVERWRITE.value)
   _cli.check(reports.check_grasp_weight, _GRASP.value, _GRASP_R.value)
   _cli.each_of("regions", _REGIONS.value, REGIONS)
   _cli.at_least(1, steps=_STEPS.value, batch_size=_BATCH.value)
@@ -251,8 +255,9 @@ def main(argv):
       {"provenance": prov.__dict__, "results": [
           {k: v for k, v in r.items() if k not in ("start", "predicted", "achieved")}
           for r in records]}, overwrite=_OVERWRITE.value))
-  _figure(paths[3], records)
-  print("wrote", *map(str, written), paths[3])
+  figure = _outputs()[3]
+  _figure(figure, records)
+  print("wrote", *map(str, written), figure)
 
 
 if __name__ == "__main__":
