@@ -43,35 +43,9 @@ _WORKERS = flags.DEFINE_integer("workers", 1, "Settings studied side by side, ea
                                 "its own process on cores / workers threads.")
 
 
-def parse_setting(text: str) -> SimConfig:
-  """``"default"`` or ``"damping=0.01,velocity_damping=2"`` -> a validated SimConfig."""
-  if text.strip() == "default":
-    return SimConfig()
-  fields = {f.name: f for f in dataclasses.fields(SimConfig)}
-  overrides = {}
-  for part in text.split(","):
-    name, sep, value = part.partition("=")
-    name = name.strip()
-    if not sep or name not in fields:
-      raise ValueError(f"a setting is 'default' or field=value pairs of SimConfig "
-                       f"({', '.join(fields)}); got {part!r} in {text!r}")
-    kind = type(getattr(SimConfig(), name))
-    try:
-      overrides[name] = ({"true": True, "false": False}[value.strip().lower()]
-                         if kind is bool else kind(value))
-    except (KeyError, ValueError) as err:
-      raise ValueError(f"{name}={value!r} is not a {kind.__name__}") from err
-  return SimConfig(**overrides)
-
-
-def label(config: SimConfig) -> str:
-  """The fields of ``config`` that differ from the defaults, or 'default'."""
-  return ", ".join(f"{k}={v!r}" for k, v in _overrides(config).items()) or "default"
-
-
 def _checks():
   for s in _SETTINGS.value:
-    _cli.check(parse_setting, s)
+    _cli.check(cloth_study.parse_setting, s)
   _cli.at_least(1, tasks=_TASKS.value, workers=_WORKERS.value)
   _cli.at_least(0, sequences=_SEQUENCES.value)
   if not _EPS.value > 0 or not _EXTRA.value >= 0:
@@ -81,7 +55,7 @@ def _checks():
 
 def main(argv):
   del argv
-  configs_ = [parse_setting(s) for s in _SETTINGS.value]
+  configs_ = [cloth_study.parse_setting(s) for s in _SETTINGS.value]
   header = ["setting", "spread binary", "spread max", "spread RMS (cm)", "rerun floor binary",
             "first step vs flat", "half fold columns", "top layer", "+settle columns",
             "+settle top", "fall (s)", "landing vs first (cm)", "world-steps/s"]
@@ -94,7 +68,7 @@ def main(argv):
     studied = [f.result() for f in futures]
   rows, results, ref = [], {}, None
   for config, r in zip(configs_, studied):
-    name = label(config)
+    name = cloth_study.label(config)
     results[name] = {"config": dataclasses.asdict(config), **r}
     corner = np.asarray(r["folds"]["drop"]["corner_m"])
     ref = corner if ref is None else ref
@@ -106,7 +80,7 @@ def main(argv):
                  f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref)), 2),
                  round(s["world_steps_per_s"], 1)])
     print(rows[-1], flush=True)
-  first = label(configs_[0])
+  first = cloth_study.label(configs_[0])
   chosen = cloth_study.choose(results, first)
   flat = results[first]["folds"]["flat"]
   prov = tables.provenance([_SEED.value], extra={"backend": "cpu", "tasks": _TASKS.value,
@@ -133,14 +107,10 @@ def main(argv):
                                  _OVERWRITE.value))
   print("wrote", *map(str, paths))
   # One line a script can read: the chosen setting as generate_data.py flags.
-  print("CHOSEN_FLAGS:", " ".join(f"--{k}={v}" for k, v in _overrides(
-      parse_setting(_SETTINGS.value[[label(c) for c in configs_].index(chosen)])).items()))
+  chosen_config = configs_[[cloth_study.label(c) for c in configs_].index(chosen)]
+  print("CHOSEN_FLAGS:", " ".join(f"--{k}={v}" for k, v in
+                                  cloth_study.overrides(chosen_config).items()))
 
-
-def _overrides(config: SimConfig) -> dict:
-  base = SimConfig()
-  return {f.name: getattr(config, f.name) for f in dataclasses.fields(SimConfig)
-          if getattr(config, f.name) != getattr(base, f.name)}
 
 
 if __name__ == "__main__":

@@ -1,7 +1,6 @@
 """The cloth study: its measurements on a tiny cloth, its choice rule, its launcher."""
 
 import copy
-import importlib.util
 import pathlib
 import subprocess
 import sys
@@ -15,14 +14,6 @@ from emdjax.sim import backends
 from emdjax.sim.config import SimConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-
-
-def _launcher():
-  spec = importlib.util.spec_from_file_location("cloth_study_launcher",
-                                                ROOT / "experiments" / "cloth_study.py")
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
 
 
 def _result(spread, fold_cols=290, top=5, fall=0.144, corner=(-0.7, -0.7, 0.005), wall=10.0):
@@ -103,7 +94,7 @@ def test_a_record_without_velocity_damping_means_none():
 
 
 def test_parse_setting():
-  launcher = _launcher()
+  launcher = cloth_study
   assert launcher.parse_setting("default") == SimConfig()
   c = launcher.parse_setting("damping=0.02,solver_iterations=100,selfcollide=false")
   assert (c.damping, c.solver_iterations, c.selfcollide) == (0.02, 100, False)

@@ -41,6 +41,39 @@ from emdjax.sim import generate
 from emdjax.sim.config import GenerateConfig, SimConfig
 
 
+def parse_setting(text: str) -> SimConfig:
+  """``"default"`` or ``"damping=0.01,velocity_damping=2"`` -> a validated SimConfig."""
+  if text.strip() == "default":
+    return SimConfig()
+  fields = {f.name: f for f in dataclasses.fields(SimConfig)}
+  values = {}
+  for part in text.split(","):
+    name, sep, value = part.partition("=")
+    name = name.strip()
+    if not sep or name not in fields:
+      raise ValueError(f"a setting is 'default' or field=value pairs of SimConfig "
+                       f"({', '.join(fields)}); got {part!r} in {text!r}")
+    kind = type(getattr(SimConfig(), name))
+    try:
+      values[name] = ({"true": True, "false": False}[value.strip().lower()]
+                         if kind is bool else kind(value))
+    except (KeyError, ValueError) as err:
+      raise ValueError(f"{name}={value!r} is not a {kind.__name__}") from err
+  return SimConfig(**values)
+
+
+def label(config: SimConfig) -> str:
+  """The fields of ``config`` that differ from the defaults, or 'default'."""
+  return ", ".join(f"{k}={v!r}" for k, v in overrides(config).items()) or "default"
+
+
+def overrides(config: SimConfig) -> dict:
+  """The fields of ``config`` that differ from ``SimConfig()``'s, by name."""
+  base = SimConfig()
+  return {f.name: getattr(config, f.name) for f in dataclasses.fields(SimConfig)
+          if getattr(config, f.name) != getattr(base, f.name)}
+
+
 def _binary_errors(a: np.ndarray, b: np.ndarray, voxel_config) -> np.ndarray:
   got = planning.observe_batch(np.asarray(a, np.float32), voxel_config)
   want = planning.observe_batch(np.asarray(b, np.float32), voxel_config)
