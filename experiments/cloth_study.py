@@ -4,7 +4,7 @@ r"""Repeatability and cloth behaviour of candidate simulator settings (C MuJoCo)
       --setting=damping=0,velocity_damping=0 --setting=default \
       --setting=damping=0.01 --out=experiments/results/cpu --stem=cloth_study
 
-Each ``--setting`` is ``default`` (today's ``SimConfig``) or comma-separated
+Each ``--setting`` is ``default`` (the ``SimConfig`` defaults) or comma-separated
 ``field=value`` overrides of it. For each: the outcome spread of the second step of
 ``--tasks`` random two-step tasks under a ``--eps`` m perturbation of its start, the
 rerun floor of a ``--sequences``-sequence dataset generated with it, a scripted half
