@@ -41,39 +41,80 @@ _STEM = flags.DEFINE_string("stem", "cloth_study", "File name stem.")
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace existing files.")
 _WORKERS = flags.DEFINE_integer("workers", 1, "Settings studied side by side, each in "
                                 "its own process on cores / workers threads.")
+_SCREEN = flags.DEFINE_integer(
+    "screen_tasks", 0, "If > 0: first screen every setting on this many tasks (no rerun "
+    "floor), then measure the first setting and the --finalists best admissible ones "
+    "again on --tasks tasks; the choice is made among those.")
+_FINALISTS = flags.DEFINE_integer("finalists", 3, "Settings measured again after the "
+                                  "screen, besides the first.")
 
 
 def _checks():
   for s in _SETTINGS.value:
     _cli.check(cloth_study.parse_setting, s)
   _cli.at_least(1, tasks=_TASKS.value, workers=_WORKERS.value)
-  _cli.at_least(0, sequences=_SEQUENCES.value)
+  _cli.at_least(0, sequences=_SEQUENCES.value, screen_tasks=_SCREEN.value,
+                finalists=_FINALISTS.value)
+  if _SCREEN.value and _SCREEN.value >= _TASKS.value:
+    _cli.refuse(f"--screen_tasks ({_SCREEN.value}) must be below --tasks ({_TASKS.value})")
   if not _EPS.value > 0 or not _EXTRA.value >= 0:
     _cli.refuse("--eps must be > 0 and --extra_settle_s >= 0")
   _cli.new_tables(_OUT.value, [_STEM.value], _OVERWRITE.value)
 
 
+def _study_all(configs_, tasks, sequences, folds=None):
+  """``cloth_study.study`` of every config, ``--workers`` at a time; ``folds``: fold
+  checks to reuse, one per config."""
+  workers = min(_WORKERS.value, len(configs_))
+  nthread = max(1, (os.cpu_count() or 1) // workers)
+  folds = folds or [None] * len(configs_)
+  with concurrent.futures.ProcessPoolExecutor(
+      workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    futures = [pool.submit(cloth_study.study, c, tasks, sequences, _SEED.value, _EPS.value,
+                           _EXTRA.value, nthread, f) for c, f in zip(configs_, folds)]
+    return [f.result() for f in futures]
+
+
 def main(argv):
   del argv
   configs_ = [cloth_study.parse_setting(s) for s in _SETTINGS.value]
-  header = ["setting", "spread binary", "spread max", "spread RMS (cm)", "rerun floor binary",
-            "first step vs flat", "half fold columns", "top layer", "+settle columns",
-            "+settle top", "fall (s)", "landing vs first (cm)", "world-steps/s"]
-  workers = min(_WORKERS.value, len(configs_))
-  nthread = max(1, (os.cpu_count() or 1) // workers)
-  args = (_TASKS.value, _SEQUENCES.value, _SEED.value, _EPS.value, _EXTRA.value, nthread)
-  with concurrent.futures.ProcessPoolExecutor(
-      workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-    futures = [pool.submit(cloth_study.study, c, *args) for c in configs_]
-    studied = [f.result() for f in futures]
-  rows, results, ref = [], {}, None
-  for config, r in zip(configs_, studied):
+  names = [cloth_study.label(c) for c in configs_]
+  header = ["setting", "tasks", "spread binary", "spread max", "spread RMS (cm)",
+            "rerun floor binary", "first step vs flat", "half fold columns", "top layer",
+            "+settle columns", "+settle top", "fall (s)", "landing vs first (cm)",
+            "world-steps/s"]
+  screened = {}
+  if _SCREEN.value:
+    print(f"screening {len(configs_)} settings on {_SCREEN.value} tasks", flush=True)
+    screened = dict(zip(names, _study_all(configs_, _SCREEN.value, 0)))
+    for n, r in screened.items():
+      f = r["folds"]
+      print(f"screen {n}: spread {r['spread']['binary']['mean']:.5f} folds "
+            f"{f['half_fold_settled']['columns']}/{f['half_fold_settled']['top_layer']} "
+            f"fall {f['drop']['fall_s']} s/manip "
+            f"{cloth_study.cost_per_manipulation(r):.2f} "
+            f"{cloth_study.admissible(r, screened[names[0]])}", flush=True)
+    final = cloth_study.finalists(screened, names[0], _FINALISTS.value)
+    print("finalists:", final, flush=True)
+    pick = [names.index(n) for n in final]
+    studied = _study_all([configs_[i] for i in pick], _TASKS.value, _SEQUENCES.value,
+                         [screened[names[i]]["folds"] for i in pick])
+    final_configs = [configs_[i] for i in pick]
+  else:
+    studied = _study_all(configs_, _TASKS.value, _SEQUENCES.value)
+    final_configs = configs_
+  rows, results, screen_only = [], {}, {}
+  ref = np.asarray(studied[0]["folds"]["drop"]["corner_m"])
+  listed = [(c, r, results) for c, r in zip(final_configs, studied)]
+  listed += [(c, screened[n], screen_only) for c, n in zip(configs_, names)
+             if screened and n not in {cloth_study.label(x) for x in final_configs}]
+  for config, r, book in listed:
     name = cloth_study.label(config)
-    results[name] = {"config": dataclasses.asdict(config), **r}
+    book[name] = {"config": dataclasses.asdict(config), **r}
     corner = np.asarray(r["folds"]["drop"]["corner_m"])
-    ref = corner if ref is None else ref
     s, f = r["spread"], r["folds"]
-    rows.append([name, s["binary"]["mean"], s["binary"]["max"], 100 * s["vertex_rms_m"],
+    rows.append([name, s["tasks"], s["binary"]["mean"], s["binary"]["max"],
+                 100 * s["vertex_rms_m"],
                  r["rerun"]["binary_error"]["mean"] if "rerun" in r else "-",
                  s["first_step_change"], f["half_fold"]["columns"], f["half_fold"]["top_layer"],
                  f["half_fold_settled"]["columns"], f["half_fold_settled"]["top_layer"],
@@ -96,18 +137,23 @@ def main(argv):
            f"{_EXTRA.value:g} s more. Drop: corner 0 lifted to the lift height and let go.",
            "world-steps/s: the spread's simulations on this machine (shared cores make it "
            "a rough number).",
+           *([f"Screen: every setting first on {_SCREEN.value} tasks; the first setting "
+              f"and the {_FINALISTS.value} admissible ones of smallest spread measured again "
+              f"on {_TASKS.value} (the rows with {_TASKS.value} tasks); the choice is among "
+              "those."] if _SCREEN.value else []),
            f"Chosen by `cloth_study.choose` (folds flat, falls like the first setting, at most "
            f"{cloth_study.MAX_COST}x its cost per manipulation; of those the smallest spread): "
            f"**{chosen}**."]
   paths = tables.write(_OUT.value, _STEM.value, "Cloth settings: repeatability and behaviour",
                        header, rows, prov, notes, _OVERWRITE.value)
   paths.append(tables.write_json(f"{_OUT.value}/{_STEM.value}.json",
-                                 {"results": results, "chosen": chosen,
+                                 {"results": results, "screened": screen_only,
+                                  "chosen": chosen,
                                   "command": prov.command, "device": prov.device},
                                  _OVERWRITE.value))
   print("wrote", *map(str, paths))
   # One line a script can read: the chosen setting as generate_data.py flags.
-  chosen_config = configs_[[cloth_study.label(c) for c in configs_].index(chosen)]
+  chosen_config = configs_[names.index(chosen)]
   print("CHOSEN_FLAGS:", " ".join(f"--{k}={v}" for k, v in
                                   cloth_study.overrides(chosen_config).items()))
 

@@ -192,14 +192,16 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
 
 
 def study(config: SimConfig, tasks: int, sequences: int, seed: int = 0,
-          eps: float = 1e-7, extra_settle_s: float = 5.0, nthread: int = 0) -> dict:
+          eps: float = 1e-7, extra_settle_s: float = 5.0, nthread: int = 0,
+          folds: dict | None = None) -> dict:
   """All three measurements of one setting (C MuJoCo on ``nthread`` threads, 0: all
-  CPUs), in one dict."""
+  CPUs), in one dict. ``folds``: a ``fold_checks`` result of the same setting to reuse
+  (they are deterministic) instead of simulating them again."""
   sim = backends.make_simulator(config, "cpu", nthread=nthread)
   out = {"spread": perturbation_spread(sim, tasks, seed, eps)}
   if sequences:
     out["rerun"] = rerun_floor(config, sequences, seed)
-  out["folds"] = fold_checks(config, extra_settle_s)
+  out["folds"] = fold_checks(config, extra_settle_s) if folds is None else folds
   return out
 
 
@@ -245,3 +247,17 @@ def choose(results: dict[str, dict], reference: str) -> str:
   if not ok:
     return reference
   return min(ok, key=lambda n: results[n]["spread"]["binary"]["mean"])
+
+
+def finalists(results: dict[str, dict], reference: str, count: int) -> list[str]:
+  """The names of a screening pass's settings to measure again with more tasks: the
+  ``count`` admissible ones (``admissible`` against ``reference``) of smallest spread,
+  in that order, after ``reference`` itself (always first)."""
+  if reference not in results:
+    raise ValueError(f"reference {reference!r} is not among {sorted(results)}")
+  if not (isinstance(count, int) and count >= 0):
+    raise ValueError(f"count must be an integer >= 0, got {count!r}")
+  ok = [n for n, r in results.items()
+        if n != reference and all(admissible(r, results[reference]).values())]
+  ok.sort(key=lambda n: results[n]["spread"]["binary"]["mean"])
+  return [reference] + ok[:count]
