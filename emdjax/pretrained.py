@@ -172,6 +172,17 @@ def training_wall_s(run_dir: str | os.PathLike, upto_step: int | None = None) ->
   return total
 
 
+def logged_steps(run_dir: str | os.PathLike) -> int | None:
+  """The highest step a run's ``metrics.jsonl`` logs; None without a log or steps."""
+  path = pathlib.Path(run_dir) / "metrics.jsonl"
+  if not path.is_file():
+    return None
+  with open(path) as f:
+    steps = [json.loads(line).get("step") for line in filter(str.strip, f)]
+  steps = [s for s in steps if isinstance(s, int)]
+  return max(steps) if steps else None
+
+
 def export(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike = MODELS_DIR, *,
            data: str | os.PathLike, command: str, device: str,
            wall_s: float | None = None, tasks: dict[str, Task] | None = None,
@@ -221,8 +232,11 @@ def export(run_dir: str | os.PathLike, name: str, out_dir: str | os.PathLike = M
   tasks = dict(tasks or {})
   _check_tasks(tasks)
   exp, params, meta = runs.load_run(str(run_dir), "best")
+  # Steps trained: the last checkpoint's, else the last logged (a run brought home with
+  # only its best checkpoint and log), else the best checkpoint's.
   last_steps = checkpoint.steps(str(run_dir), "last")
-  steps = last_steps[-1] if last_steps else meta["step"]
+  steps = (last_steps[-1] if last_steps else
+           logged_steps(run_dir) or meta["step"])
   modules = {k: _flatten(v) for k, v in params.items()} if isinstance(params, dict) else None
   if not modules:
     raise ValueError(f"the params of {run_dir} are not a dict of modules")

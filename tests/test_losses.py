@@ -67,17 +67,18 @@ def test_loss_grads_equal_separate_gradients(params, names, merge):
   got, grads = jax.jit(losses.loss_grads, static_argnums=(2, 3, 4))(params, batch, TINY,
                                                                    names, merge)
   fields = ("s_before", "action", "s_after")
-  ref_s = lambda p: _mean(losses.loss_s, p, batch, *fields)
+  # The references run jitted: op by op, their compiles take a minute.
+  ref_s = jax.jit(lambda p: _mean(losses.loss_s, p, batch, *fields))
   np.testing.assert_allclose(got["loss_s"], ref_s(params), rtol=1e-5)
-  _close(grads[0], jax.grad(ref_s)(params))
+  _close(grads[0], jax.jit(jax.grad(ref_s))(params))
   if names[1] == "c":
-    ref_c = lambda p: _mean(losses.loss_c, p, batch, *fields)
+    ref_c = jax.jit(lambda p: _mean(losses.loss_c, p, batch, *fields))
     np.testing.assert_allclose(got["loss_c"], ref_c(params), rtol=1e-5)
-    _close(grads[1]["manipulator"], jax.grad(ref_c)(params)["manipulator"])
+    _close(grads[1]["manipulator"], jax.jit(jax.grad(ref_c))(params)["manipulator"])
   else:
-    ref_r = lambda p: _mean(losses.loss_r, p, batch, "s_before", "s_after")
+    ref_r = jax.jit(lambda p: _mean(losses.loss_r, p, batch, "s_before", "s_after"))
     np.testing.assert_allclose(got["loss_r"], ref_r(params), rtol=1e-5)
-    g = jax.grad(ref_r)(params)
+    g = jax.jit(jax.grad(ref_r))(params)
     _close({k: grads[1][k] for k in ("encoder", "decoder")},
            {k: g[k] for k in ("encoder", "decoder")})
     # loss_r does not depend on M.
@@ -86,15 +87,16 @@ def test_loss_grads_equal_separate_gradients(params, names, merge):
 
 def test_loss_grads_straight_through_with_discretization(params):
   cfg = dataclasses.replace(TINY, discretize=True)
-  _, grads = losses.loss_grads(params, _batch(), cfg, ("s",))
+  _, grads = jax.jit(losses.loss_grads, static_argnums=(2, 3))(params, _batch(), cfg, ("s",))
   assert all(bool(jnp.any(g != 0)) for g in jax.tree.leaves(grads[0]["encoder"])[:2])
 
 
 def test_example_metrics_consistent(params):
   batch = _batch(2)
-  m = losses.example_metrics(params, batch.s_before[0], batch.action[0], batch.s_after[0], TINY)
-  np.testing.assert_allclose(m["pred_mse"], losses.loss_s(
-      params, batch.s_before[0], batch.action[0], batch.s_after[0], TINY), rtol=1e-6)
+  args = (params, batch.s_before[0], batch.action[0], batch.s_after[0], TINY)
+  m = jax.jit(losses.example_metrics, static_argnums=4)(*args)
+  np.testing.assert_allclose(m["pred_mse"], jax.jit(losses.loss_s, static_argnums=4)(*args),
+                             rtol=1e-6)
   assert set(m) == {"loss_c", "rec_before_mse", "rec_before_binary", "rec_after_mse",
                     "rec_after_binary", "pred_mse", "pred_binary"}
 

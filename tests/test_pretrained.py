@@ -31,9 +31,12 @@ def _launch(script, *args, check=True):
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-  """A tiny C MuJoCo dataset (5 x 5 cloth) and a tiny C4 trained on it for 4 steps."""
+  """A tiny C MuJoCo dataset (9 x 9 cloth) and a run of a tiny C4 on it: initialised
+  params saved as the best checkpoint of step 2, and a training log up to step 4 (what a
+  run brought home with its best checkpoint and log holds)."""
+  from emdjax.model import emd  # pylint: disable=g-import-not-at-top
   from emdjax.sim import generate  # pylint: disable=g-import-not-at-top
-  from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
+  from emdjax.train import checkpoint  # pylint: disable=g-import-not-at-top
   root = tmp_path_factory.mktemp("pretrained")
   data = str(root / "data")
   generate.generate(data, TINY_SIM,
@@ -44,10 +47,15 @@ def tiny(tmp_path_factory):
   e = dataclasses.replace(
       e, model=ModelConfig(features=(4, 4, 8, 8, 8, 16), voxel_shape=shape, m_layers=3),
       voxel=data_config.VoxelConfig(shape=shape),
-      train=dataclasses.replace(e.train, num_steps=4, eval_every=2, log_every=2,
-                                checkpoint_every=4, steps_per_call=2))
+      train=dataclasses.replace(e.train, num_steps=4))
   run = str(root / "run")
-  trainer.train_on_dataset(e, data, run, progress=False)
+  checkpoint.save(run, "best", 2, {"params": emd.init(jax.random.key(0), e.model)},
+                  {"experiment": e.name, "config": dataclasses.asdict(e), "seed": 0,
+                   "step": 2})
+  with open(os.path.join(run, "metrics.jsonl"), "w") as f:
+    for step in (2, 4):
+      f.write(json.dumps({"step": step, "loss_s": 0.5, "steps_per_s": 4.0}) + "\n")
+    f.write(json.dumps({"step": 4, "val_loss_s": 0.5}) + "\n")
   return data, run, root
 
 
@@ -93,7 +101,7 @@ def test_round_trip(tiny, tmp_path):
   assert meta["training"]["command"] == "python train.py --tiny"
   assert meta["training"]["device"] == "cpu: test"
   assert meta["training"]["steps"] == 4 and meta["params"]["step"] == meta_run["step"]
-  assert meta["training"]["wall_s"] > 0
+  assert meta["training"]["wall_s"] == pytest.approx(1.0)  # 4 logged steps at 4 steps/s
   assert meta["dataset"]["sha256"] == pretrained.dataset_hash(data)
   assert meta["dataset"]["name"] == "data"
   assert configs.SimConfig.from_dict(meta["sim_config"]) == TINY_SIM
