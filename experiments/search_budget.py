@@ -38,6 +38,7 @@ import numpy as np
 
 from emdjax import _cli
 from emdjax import rng
+from emdjax.bench import flops
 from emdjax.data import dataset
 from emdjax.data import tasks as tasks_lib
 from emdjax.eval import planning, runs, tables
@@ -149,7 +150,7 @@ def main(argv):
         r = planner.plan_batch(model, params, starts, goals, n, keys, pc)
         losses[b] = np.asarray(r.loss, np.float64)
         its[b] = np.broadcast_to(np.asarray(r.iterations, np.float64), losses[b].shape)
-        extra[b] = {"gflop": planner.plan_flops(exp.model, n, pc).max_total / 1e9,
+        extra[b] = {"gflop": flops.plan_flops(exp.model, n, pc).max_total / 1e9,
                     "ms": (latency_ms(model, params, starts[0], goals[0], n, key, pc,
                                       _TIMES.value) if _TIMES.value else float("nan"))}
         pooled[b].append(losses[b])
@@ -192,7 +193,8 @@ def main(argv):
            "start state that the budget gives up; no worse: share of tasks with loss <= "
            "the reference's.",
            "ms / plan: median latency of single plans (one task, compiled) on the device "
-           "named above; GFLOP: per plan at the budget's maximum (planner.plan_flops)."]
+           "named above; GFLOP: per plan at the budget's maximum "
+           "(emdjax.bench.flops.plan_flops)."]
   paths = tables.write_with_json(_OUT.value, _STEM.value, "Plan quality vs search budget "
                                  "(iRprop-)", HEADER, rows, prov, results, notes=notes,
                                  overwrite=_OVERWRITE.value)

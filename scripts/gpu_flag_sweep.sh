@@ -49,7 +49,7 @@ TRAIN_RUN_S=${TRAIN_RUN_S:-$((5 * PER_RUN_S))}
 # in every iteration (--prepare=0), in one process on one device.
 PLAN_TASK=${PLAN_TASK:-"--task=plan --plan_lengths=3 --plan_patience=100 --plan_batch=256 --repeats=3 --grad_mode=reverse --compute_dtype=float32 --plan_budgets=10x100,40x30,10x40 --plan_check_every=1,10 --prepare=1,0"}
 PLAN_RUN_S=${PLAN_RUN_S:-$((6 * PER_RUN_S))}
-# The device's own compiled programs, counted (emdjax/hlo.py; no timing): launches per
+# The device's own compiled programs, counted (emdjax/bench/hlo.py; no timing): launches per
 # training step and per planner iteration, to set against the deviceless H100 counts
 # of BUILD_NOTES.md (compiled without the device's autotuning). Runs once,
 # with XLA's default flags, after the timed tasks; KERNELS_TASK="" skips it.

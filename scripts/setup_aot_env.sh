@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Creates ./.aotvenv: emdjax with the tested pins plus JAX's CUDA plugin of the same
 # JAX version, for compiling GPU programs on a machine without a GPU (the kernel
-# counts of `experiments/benchmark.py --task=kernels --target=h100`, emdjax/hlo.py).
+# counts of `experiments/benchmark.py --task=kernels --target=h100`, emdjax/bench/hlo.py).
 # The CUDA wheels are ~3 GB; nothing here needs a GPU or a driver.
 # Prints the command prefix to use on its last line.
 set -euo pipefail

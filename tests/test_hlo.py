@@ -1,10 +1,10 @@
-"""emdjax.hlo: launch counts read from compiled HLO text."""
+"""emdjax.bench.hlo: launch counts read from compiled HLO text."""
 
 import jax
 import jax.numpy as jnp
 import pytest
 
-from emdjax import hlo
+from emdjax.bench import hlo
 
 # A hand-written scheduled module: an entry with one fusion and a while loop of known
 # trip count, whose body has a fusion, a custom call, a copy, tuple plumbing, a call

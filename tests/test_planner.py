@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import toys
 
+from emdjax.bench import flops
 from emdjax.model.config import ModelConfig
 from emdjax.plan import planner
 from emdjax.plan.config import PlanConfig
@@ -296,24 +297,24 @@ def test_predict_shapes():
 
 
 def test_plan_flops_formula():
-  f = planner.plan_flops(ModelConfig(), 3, CFG)
-  sizes = planner.manipulator_sizes(ModelConfig())
+  f = flops.plan_flops(ModelConfig(), 3, CFG)
+  sizes = flops.manipulator_sizes(ModelConfig())
   assert sizes[0] == (518, 1024) and sizes[-1] == (1030, 512) and len(sizes) == 9
   s = 518 * 1024 + 7 * 1030 * 1024 + 1030 * 512
   assert f.per_iteration == 10 * 3 * 4 * s
-  enc, dec = planner.conv_flops(ModelConfig())
+  enc, dec = flops.conv_flops(ModelConfig())
   assert f.setup == 2 * enc + 3 * 2 * s + dec
   assert f.max_total == f.setup + 100 * f.per_iteration
-  v = planner.plan_flops([(4, 3), (3, 2)], 2, PlanConfig(mode="voxel", num_instances=1),
-                         decoder_flops=10)
+  v = flops.plan_flops([(4, 3), (3, 2)], 2, PlanConfig(mode="voxel", num_instances=1),
+                       decoder_flops=10)
   assert v.per_iteration == 2 * 4 * 18 + 2 * 10
   with pytest.raises(ValueError, match="decoder_flops"):
-    planner.plan_flops([(4, 3)], 1, PlanConfig(mode="voxel"))
-  fwd = planner.plan_flops(ModelConfig(), 3, dataclasses.replace(CFG, grad_mode="forward"))
+    flops.plan_flops([(4, 3)], 1, PlanConfig(mode="voxel"))
+  fwd = flops.plan_flops(ModelConfig(), 3, dataclasses.replace(CFG, grad_mode="forward"))
   assert fwd.per_iteration == 10 * 19 * 3 * 2 * s and fwd.setup == f.setup
-  vf = planner.plan_flops([(4, 3), (3, 2)], 2,
-                          PlanConfig(mode="voxel", num_instances=1, grad_mode="forward"),
-                          decoder_flops=10)
+  vf = flops.plan_flops([(4, 3), (3, 2)], 2,
+                        PlanConfig(mode="voxel", num_instances=1, grad_mode="forward"),
+                        decoder_flops=10)
   assert vf.per_iteration == 13 * (2 * 2 * 18 + 10)
 
 

@@ -167,8 +167,8 @@ class SamplingConfig:
   costs ``population * iterations`` forward evaluations (no backward pass). The
   default 2000 matches the gradient planner's worst case in FLOPs: iRprop- runs 10
   instances x up to 100 iterations of forward + backward, and a backward pass of the
-  input gradient costs about one forward (``planner.plan_flops``), i.e. 2000
-  forward-equivalents. Round 0 draws from the same distribution as iRprop-'s initial
+  input gradient costs about one forward (``emdjax.bench.flops.plan_flops``), i.e.
+  2000 forward-equivalents. Round 0 draws from the same distribution as iRprop-'s initial
   plans (``grasp_range``, ``max_displacement``, ``one_hand_prob``); random shooting
   keeps drawing from it, CEM refits a diagonal Gaussian to the ``num_elites`` best
   plans of each round.

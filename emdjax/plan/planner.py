@@ -42,25 +42,26 @@ Design decisions (measurements in BUILD_NOTES.md, "Planner"):
   recompile.
 - The loss is a weighted sum of cost terms (``emdjax.plan.costs``; keyword
   ``costs``): the functions are static, weights and data traced. Without
-  ``costs`` it is the paper's state matching for ``mode`` (weight 1, the same numbers
-  as before the terms existed: ``1.0 * x`` is exact).
+  ``costs`` it is the paper's state matching for ``mode`` (weight 1: ``1.0 * x`` is
+  exact, so the loss is the bare state-matching MSE to the bit).
+- Every public function checks its arguments before it traces anything
+  (``emdjax.plan.checks``). The FLOPs of a search are counted by
+  ``emdjax.bench.flops.plan_flops``.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from emdjax.optim import irprop
+from emdjax.plan import checks
 from emdjax.plan import costs as costs_lib
+from emdjax.plan.checks import ACTION_SIZE
 from emdjax.plan.config import PlanConfig
-
-ACTION_SIZE = 6
 
 
 class PlanResult(NamedTuple):
@@ -363,154 +364,6 @@ def _predict_jit(model, params, start, actions):
   return jnp.stack(out)
 
 
-# ------------------------------------------------------------------------ validation
-
-
-def _is_concrete(x) -> bool:
-  return not isinstance(x, jax.core.Tracer)
-
-
-def _spec(x, name: str) -> jax.ShapeDtypeStruct:
-  if not (hasattr(x, "shape") and hasattr(x, "dtype")):
-    try:
-      x = np.asarray(x)
-    except Exception as e:  # noqa: BLE001 - any failure means "not an array"
-      raise ValueError(f"{name} must be an array, got {type(x).__name__}") from e
-  return jax.ShapeDtypeStruct(tuple(x.shape), np.dtype(x.dtype))
-
-
-def _check_voxels(x, name: str, batched: bool) -> jax.ShapeDtypeStruct:
-  spec = _spec(x, name)
-  rank = 4 if batched else 3
-  what = "[B, X, Y, Z]" if batched else "[X, Y, Z]"
-  if len(spec.shape) != rank:
-    raise ValueError(f"{name} must be voxels {what}, got shape {spec.shape}")
-  dt = spec.dtype
-  if not (dt == np.bool_ or np.issubdtype(dt, np.integer) or np.issubdtype(dt, np.floating)):
-    raise ValueError(f"{name} must have a boolean, integer or real floating dtype "
-                     f"(binary voxels), got {dt}")
-  if _is_concrete(x) and not bool(np.isfinite(np.asarray(x, np.float32)).all()):
-    raise ValueError(f"{name} contains non-finite values (NaN or inf)")
-  return spec
-
-
-def _as_voxels(x) -> jax.Array:
-  x = jnp.asarray(x)
-  return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.float32)
-
-
-def _plan_values(x, spec: jax.ShapeDtypeStruct, name: str) -> jax.Array:
-  """Plans given by the caller (shape checked by the caller) as float32: refuses a
-  non-floating dtype and, when concrete, non-finite values."""
-  if not np.issubdtype(spec.dtype, np.floating):
-    raise ValueError(f"{name} must be floating, got {spec.dtype}")
-  if _is_concrete(x) and not bool(np.isfinite(np.asarray(x)).all()):
-    raise ValueError(f"{name} contains non-finite values (NaN or inf)")
-  return jnp.asarray(x, jnp.float32)
-
-
-def _check_n(n, name: str = "n") -> int:
-  if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-    raise ValueError(f"{name} must be an integer >= 1 (it is static), got {n!r}")
-  return int(n)
-
-
-def _check_config(config) -> PlanConfig:
-  if not isinstance(config, PlanConfig):
-    raise ValueError(f"config must be a PlanConfig, got {type(config).__name__}")
-  return config
-
-
-def _check_key(key, batch: int | None):
-  try:
-    key = jnp.asarray(key)
-  except Exception as e:  # noqa: BLE001
-    raise ValueError(f"key{'s' if batch else ''} must be a JAX PRNG key, "
-                     f"got {type(key).__name__}") from e
-  name = "keys" if batch is not None else "key"
-  lead = () if batch is None else (batch,)
-  if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-    ok = key.shape == lead
-  else:
-    ok = key.dtype == jnp.uint32 and key.shape == lead + (2,)
-  if not ok:
-    raise ValueError(f"{name} must be a PRNG key of shape {lead} (jax.random.key) or a "
-                     f"uint32 array of shape {lead + (2,)} (jax.random.PRNGKey), got "
-                     f"{key.dtype} of shape {key.shape}")
-  return key
-
-
-def _check_model(model) -> None:
-  for f in ("encode", "manipulate", "decode"):
-    if not callable(getattr(model, f, None)):
-      raise ValueError(f"model must have callable encode, manipulate and decode (an "
-                       f"emdjax.model.emd.Model), got {type(model).__name__} without {f!r}")
-  try:
-    hash(model)
-  except TypeError as e:
-    raise ValueError("model must be hashable (a NamedTuple of functions); it is a static "
-                     "argument of the jitted planner") from e
-
-
-@functools.lru_cache(maxsize=256)
-def _model_signature(model, treedef, leaves, voxels):
-  """Shapes of E, M, D on these input shapes; raises ValueError on a mismatch."""
-  params = treedef.unflatten([jax.ShapeDtypeStruct(s, d) for s, d in leaves])
-  start = jax.ShapeDtypeStruct(*voxels)
-  try:
-    latent = jax.eval_shape(model.encode, params, start)
-  except Exception as e:  # noqa: BLE001 - re-raised with the arguments named
-    raise ValueError(
-        f"model.encode failed on start voxels of shape {start.shape} ({start.dtype}): "
-        f"either start/goal do not have the model's voxel shape or params come from "
-        f"another model configuration. {type(e).__name__}: {e}") from e
-  action = jax.ShapeDtypeStruct((ACTION_SIZE,), jnp.float32)
-  try:
-    nxt = jax.eval_shape(model.manipulate, params, latent, action)
-  except Exception as e:  # noqa: BLE001
-    raise ValueError(f"params do not match the model: model.manipulate failed on a latent "
-                     f"of shape {latent.shape} and an action [6]. {type(e).__name__}: "
-                     f"{e}") from e
-  if getattr(nxt, "shape", None) != latent.shape:
-    raise ValueError(f"params do not match the model: model.manipulate maps a latent of "
-                     f"shape {latent.shape} to {getattr(nxt, 'shape', nxt)}")
-  try:
-    out = jax.eval_shape(model.decode, params, latent)
-  except Exception as e:  # noqa: BLE001
-    raise ValueError(f"params do not match the model: model.decode failed on a latent of "
-                     f"shape {latent.shape}. {type(e).__name__}: {e}") from e
-  if getattr(out, "shape", None) != start.shape:
-    raise ValueError(f"start/goal have shape {start.shape} but the model's voxels (decoder "
-                     f"output) have shape {getattr(out, 'shape', out)}")
-  return latent.shape
-
-
-def _check_params(model, params, voxels: jax.ShapeDtypeStruct) -> None:
-  leaves, treedef = jax.tree.flatten(params)
-  specs = []
-  for leaf in leaves:
-    s = _spec(leaf, "params leaf")
-    specs.append((s.shape, s.dtype))
-  _model_signature(model, treedef, tuple(specs), (voxels.shape, _as_float(voxels.dtype)))
-
-
-def _as_float(dtype) -> np.dtype:
-  return np.dtype(dtype) if np.issubdtype(dtype, np.floating) else np.dtype(np.float32)
-
-
-def _check_task(model, params, start, goal, config, batched: bool = False):
-  _check_config(config)
-  _check_model(model)
-  s = _check_voxels(start, "starts" if batched else "start", batched)
-  g = _check_voxels(goal, "goals" if batched else "goal", batched)
-  if s.shape != g.shape:
-    raise ValueError(f"{'goals' if batched else 'goal'} has shape {g.shape} but "
-                     f"{'starts' if batched else 'start'} has shape {s.shape}")
-  one = jax.ShapeDtypeStruct(s.shape[1:] if batched else s.shape, s.dtype)
-  _check_params(model, params, one)
-  return s
-
-
 # ------------------------------------------------------------------------ public API
 
 
@@ -527,9 +380,9 @@ def initial_plans(key: jax.Array, n: int, config: PlanConfig = PlanConfig()) -> 
     [num_instances, n, 6] float32 plans: ``g1, g2 ~ U[-r, r]^2`` (``g2 = g1`` with
     probability ``one_hand_prob``), ``d ~ U[-d_max, d_max]^2``.
   """
-  n = _check_n(n)
-  _check_config(config)
-  key = _check_key(key, None)
+  n = checks.check_n(n)
+  checks.check_config(config)
+  key = checks.check_key(key, None)
   return _draw_plans(key, n, config.num_instances, _hyper(config))
 
 
@@ -573,20 +426,17 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
       voxels, ``n < 1``, a bad key, a params pytree that does not fit the model, or
       bad ``init_plans`` or ``costs``.
   """
-  n = _check_n(n)
-  _check_task(model, params, start_voxels, goal_voxels, config)
-  key = _check_key(key, None)
+  n = checks.check_n(n)
+  checks.check_task(model, params, start_voxels, goal_voxels, config)
+  key = checks.check_key(key, None)
   terms, cost_args = _cost_parts(costs, config.mode)
   num = config.num_instances
   if init_plans is not None:
-    spec = _spec(init_plans, "init_plans")
-    if len(spec.shape) != 3 or spec.shape[1:] != (n, ACTION_SIZE) or spec.shape[0] < 1:
-      raise ValueError(f"init_plans must have shape [I, n={n}, 6], got {spec.shape}")
-    init_plans = _plan_values(init_plans, spec, "init_plans")
-    num = spec.shape[0]
-  return _plan_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels), key,
-                   init_plans, _hyper(config), cost_args, n=n, num=num,
-                   static=_static(config, terms))
+    init_plans = checks.check_init_plans(init_plans, n)
+    num = init_plans.shape[0]
+  return _plan_jit(model, params, checks.as_voxels(start_voxels),
+                   checks.as_voxels(goal_voxels), key, init_plans, _hyper(config),
+                   cost_args, n=n, num=num, static=_static(config, terms))
 
 
 def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
@@ -614,19 +464,16 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
   Raises:
     ValueError: as ``plan`` (argument names ``starts``, ``goals``, ``keys``).
   """
-  n = _check_n(n)
-  s = _check_task(model, params, start_voxels, goal_voxels, config, batched=True)
-  keys = _check_key(keys, s.shape[0])
+  n = checks.check_n(n)
+  s = checks.check_task(model, params, start_voxels, goal_voxels, config, batched=True)
+  keys = checks.check_key(keys, s.shape[0])
   terms, cost_args = _cost_parts(costs, config.mode)
   if warm_plans is not None:
-    spec = _spec(warm_plans, "warm_plans")
-    if spec.shape != (s.shape[0], n, ACTION_SIZE):
-      raise ValueError(f"warm_plans must have shape [B={s.shape[0]}, n={n}, 6], got "
-                       f"{spec.shape}")
-    warm_plans = _plan_values(warm_plans, spec, "warm_plans")
-  return _plan_batch_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
-                         keys, _hyper(config), cost_args, n=n, num=config.num_instances,
-                         static=_static(config, terms), warm=warm_plans)
+    warm_plans = checks.check_warm_plans(warm_plans, s.shape[0], n)
+  return _plan_batch_jit(model, params, checks.as_voxels(start_voxels),
+                         checks.as_voxels(goal_voxels), keys, _hyper(config), cost_args,
+                         n=n, num=config.num_instances, static=_static(config, terms),
+                         warm=warm_plans)
 
 
 def start_losses(model, params, start_voxels: jax.typing.ArrayLike,
@@ -643,10 +490,10 @@ def start_losses(model, params, start_voxels: jax.typing.ArrayLike,
   Raises:
     ValueError: as ``plan_batch``.
   """
-  _check_task(model, params, start_voxels, goal_voxels, config, batched=True)
+  checks.check_task(model, params, start_voxels, goal_voxels, config, batched=True)
   terms, cost_args = _cost_parts(None, config.mode)
-  return _start_losses_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
-                           cost_args, terms=terms)
+  return _start_losses_jit(model, params, checks.as_voxels(start_voxels),
+                           checks.as_voxels(goal_voxels), cost_args, terms=terms)
 
 
 @functools.partial(jax.jit, static_argnames=("model", "terms"))
@@ -682,13 +529,14 @@ def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
   Returns:
     ``AutoPlanResult``; execute ``result.plan[:result.length]``.
   """
-  max_n = _check_n(max_n, "max_n")
-  _check_task(model, params, start_voxels, goal_voxels, config)
-  key = _check_key(key, None)
+  max_n = checks.check_n(max_n, "max_n")
+  checks.check_task(model, params, start_voxels, goal_voxels, config)
+  key = checks.check_key(key, None)
   terms, cost_args = _cost_parts(costs, config.mode)
-  return _plan_auto_jit(model, params, _as_voxels(start_voxels), _as_voxels(goal_voxels),
-                        key, _hyper(config), cost_args, max_n=max_n,
-                        num=config.num_instances, static=_static(config, terms))
+  return _plan_auto_jit(model, params, checks.as_voxels(start_voxels),
+                        checks.as_voxels(goal_voxels), key, _hyper(config), cost_args,
+                        max_n=max_n, num=config.num_instances,
+                        static=_static(config, terms))
 
 
 def predict(model, params, start_voxels: jax.typing.ArrayLike,
@@ -703,141 +551,12 @@ def predict(model, params, start_voxels: jax.typing.ArrayLike,
   Returns:
     [n, X, Y, Z] float voxels, entry ``t`` the predicted state after step ``t + 1``.
   """
-  _check_model(model)
-  s = _check_voxels(start_voxels, "start", False)
-  a = _spec(actions, "actions")
-  if len(a.shape) != 2 or a.shape[1] != ACTION_SIZE or a.shape[0] < 1:
-    raise ValueError(f"actions must have shape [n, 6] with n >= 1, got {a.shape}")
-  _check_params(model, params, s)
-  return _predict_jit(model, params, _as_voxels(start_voxels),
+  checks.check_prediction(model, params, start_voxels, actions)
+  return _predict_jit(model, params, checks.as_voxels(start_voxels),
                       jnp.asarray(actions, jnp.float32))
 
 
-# ----------------------------------------------------------------------------- FLOPs
-
-
-class PlanFlops(NamedTuple):
-  """FLOPs (multiply-add = 2) of one plan search, from ``plan_flops``.
-
-  Attributes:
-    per_iteration: one iteration, all instances: loss forward plus the backward
-      pass for the action gradient (input gradients only; no weight gradients).
-    setup: encoding start (and goal, latent mode) plus the final
-      ``D(M^n(E(start), plan))``.
-    max_total: ``setup + max_iterations * per_iteration``.
-  """
-
-  per_iteration: int
-  setup: int
-  max_total: int
-
-
-def manipulator_sizes(model_config) -> list[tuple[int, int]]:
-  """(fan_in, fan_out) of M's dense layers as Table 1 describes them.
-
-  ``m_layers`` counts layers as Table 1 does (input and output included), so M has
-  ``m_layers - 1`` weight layers: the first maps ``[latent, action]`` (L + 6) to the
-  hidden width 2L (state section + free section), the middle ones map
-  ``[hidden, action]`` (2L + 6; 2L without ``action_every_layer``) to 2L, the last
-  maps it to L. For C4: 518 -> 1024, 7 x (1030 -> 1024), 1030 -> 512.
-  """
-  lat, act = model_config.latent_size, model_config.action_size
-  k = model_config.m_layers - 1
-  mid_in = 2 * lat + (act if model_config.action_every_layer else 0)
-  sizes = []
-  for i in range(k):
-    fan_in = lat + act if i == 0 else mid_in
-    fan_out = lat if i == k - 1 else 2 * lat
-    sizes.append((fan_in, fan_out))
-  return sizes
-
-
-def conv_flops(model_config) -> tuple[int, int]:
-  """Forward FLOPs of E and of D for one state, from the ``ModelConfig``.
-
-  E: 3x3x3 'SAME' convolutions, stride 2x2x1 then 2x2x2 (Table 1), each
-  ``2 * 27 * c_in * c_out * output_voxels``. D mirrors E layer by layer. With
-  ``upsample="transpose"`` a layer is counted as the convolution it transposes
-  (``2 * 27 * c_in * c_out * input_voxels``: the inserted zeros are not work); with
-  ``"resize"`` (repeat, then a stride-1 convolution) it costs
-  ``2 * 27 * c_in * c_out * output_voxels``.
-  """
-  shapes = [tuple(model_config.voxel_shape)]
-  for i in range(len(model_config.features)):
-    stride = (2, 2, 1) if i == 0 else (2, 2, 2)
-    shapes.append(tuple(math.ceil(s / st) for s, st in zip(shapes[-1], stride)))
-  resize = getattr(model_config, "upsample", "transpose") == "resize"
-  channels = (1,) + tuple(model_config.features)
-  enc = dec = 0
-  for i in range(len(model_config.features)):
-    macs = 27 * channels[i] * channels[i + 1]
-    enc += 2 * macs * math.prod(shapes[i + 1])
-    dec += 2 * macs * math.prod(shapes[i] if resize else shapes[i + 1])
-  return enc, dec
-
-
-def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
-               encoder_flops: int | None = None,
-               decoder_flops: int | None = None) -> PlanFlops:
-  """FLOPs of one plan search.
-
-  With ``S = sum_l fan_in_l * fan_out_l`` over M's dense layers, ``I`` instances,
-  ``E``/``D`` the forward FLOPs of encoder/decoder for one state:
-
-    latent mode:  per_iteration = I * n * (2S + 2S)            (forward + input grads)
-                  setup = 2 E + n * 2S + D
-    voxel mode:   per_iteration = I * (n * 4S + 2 D)
-                  setup = E + n * 2S + D
-
-  With ``grad_mode="forward"`` the 6 n tangents ride along every forward operation
-  instead of one backward pass: per_iteration = I * (1 + 6 n) * n * 2S (latent) or
-  I * (1 + 6 n) * (n * 2S + D) (voxel).
-
-  Elementwise work (tanh, discretization, losses, iRprop-) is left out (< 1%). C4,
-  n = 3, I = 10: S = 8,440,832, so a latent-mode iteration is 1.013 GFLOP and 100
-  iterations 101 GFLOP.
-
-  Args:
-    model: a ``ModelConfig`` or a sequence of M's dense ``(fan_in, fan_out)``.
-    n: plan length.
-    config: ``mode``, ``num_instances``, ``max_iterations`` and ``grad_mode`` are
-      used.
-    encoder_flops, decoder_flops: forward FLOPs of E and D for one state; computed
-      by ``conv_flops`` when ``model`` is a ``ModelConfig`` and not given.
-
-  Returns:
-    ``PlanFlops``.
-  """
-  n = _check_n(n)
-  _check_config(config)
-  if hasattr(model, "m_layers"):
-    sizes = manipulator_sizes(model)
-    enc, dec = conv_flops(model)
-    encoder_flops = enc if encoder_flops is None else encoder_flops
-    decoder_flops = dec if decoder_flops is None else decoder_flops
-  else:
-    sizes = [(int(a), int(b)) for a, b in model]
-  encoder_flops = 0 if encoder_flops is None else int(encoder_flops)
-  if decoder_flops is None:
-    if config.mode == "voxel":
-      raise ValueError("decoder_flops is required in voxel mode when model is a list of "
-                       "dense sizes")
-    decoder_flops = 0
-  s = sum(a * b for a, b in sizes)
-  i = config.num_instances
-  rows = 1 + 6 * n  # forward mode: the primal and one tangent per plan number
-  if config.mode == "latent":
-    per_it = (i * rows * n * 2 * s if config.grad_mode == "forward" else i * n * 4 * s)
-    setup = 2 * encoder_flops + n * 2 * s + decoder_flops
-  else:
-    per_it = (i * rows * (n * 2 * s + decoder_flops) if config.grad_mode == "forward"
-              else i * (n * 4 * s + 2 * decoder_flops))
-    setup = encoder_flops + n * 2 * s + decoder_flops
-  return PlanFlops(per_iteration=per_it, setup=setup,
-                   max_total=setup + config.max_iterations * per_it)
-
-
 __all__ = [
-    "AutoPlanResult", "PlanFlops", "PlanResult", "conv_flops", "initial_plans",
-    "manipulator_sizes", "plan", "plan_auto", "plan_batch", "plan_flops", "predict",
+    "AutoPlanResult", "PlanResult", "initial_plans", "plan", "plan_auto", "plan_batch",
+    "predict",
 ]

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from emdjax.plan import checks
 from emdjax.plan import costs as costs_lib
 from emdjax.plan import planner
 from emdjax.plan.config import PlanConfig, SamplingConfig
@@ -140,14 +141,14 @@ def _check_config(config) -> SamplingConfig:
 def _prepare(model, params, start, goal, config, costs, batched: bool):
   """Validates like ``planner.plan``; returns (hyper, cost args, static)."""
   _check_config(config)
-  planner._check_model(model)
+  checks.check_model(model)
   names = ("starts", "goals") if batched else ("start", "goal")
-  s = planner._check_voxels(start, names[0], batched)
-  g = planner._check_voxels(goal, names[1], batched)
+  s = checks.check_voxels(start, names[0], batched)
+  g = checks.check_voxels(goal, names[1], batched)
   if s.shape != g.shape:
     raise ValueError(f"{names[1]} has shape {g.shape} but {names[0]} has shape {s.shape}")
   one = jax.ShapeDtypeStruct(s.shape[1:] if batched else s.shape, s.dtype)
-  planner._check_params(model, params, one)
+  checks.check_params(model, params, one)
   terms, cost_args = planner._cost_parts(costs, config.mode)
   static = _Static(config.method, config.population, config.iterations, config.num_elites,
                    config.eval_chunk, terms, config.clip_actions)
@@ -186,12 +187,12 @@ def sample_plan(model, params, start_voxels: jax.typing.ArrayLike,
   Raises:
     ValueError: naming the bad argument, as ``planner.plan``.
   """
-  n = planner._check_n(n)
+  n = checks.check_n(n)
   _, hyper, cost_args, static = _prepare(model, params, start_voxels, goal_voxels, config,
                                          costs, batched=False)
-  key = planner._check_key(key, None)
-  return _sample_jit(model, params, planner._as_voxels(start_voxels),
-                     planner._as_voxels(goal_voxels), key, hyper, cost_args, n=n,
+  key = checks.check_key(key, None)
+  return _sample_jit(model, params, checks.as_voxels(start_voxels),
+                     checks.as_voxels(goal_voxels), key, hyper, cost_args, n=n,
                      static=static)
 
 
@@ -209,12 +210,12 @@ def sample_plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
   Returns:
     ``planner.PlanResult`` with a leading batch axis B.
   """
-  n = planner._check_n(n)
+  n = checks.check_n(n)
   s, hyper, cost_args, static = _prepare(model, params, start_voxels, goal_voxels, config,
                                          costs, batched=True)
-  keys = planner._check_key(keys, s.shape[0])
-  return _sample_batch_jit(model, params, planner._as_voxels(start_voxels),
-                           planner._as_voxels(goal_voxels), keys, hyper, cost_args, n=n,
+  keys = checks.check_key(keys, s.shape[0])
+  return _sample_batch_jit(model, params, checks.as_voxels(start_voxels),
+                           checks.as_voxels(goal_voxels), keys, hyper, cost_args, n=n,
                            static=static)
 
 

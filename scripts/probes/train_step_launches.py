@@ -19,14 +19,13 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "experiments"))
 from emdjax import configs  # pylint: disable=wrong-import-position
+from emdjax.bench import common  # pylint: disable=wrong-import-position
 from emdjax.data import augment, voxel  # pylint: disable=wrong-import-position
 from emdjax.data import config as data_config  # pylint: disable=wrong-import-position
 from emdjax.sim.config import SimConfig  # pylint: disable=wrong-import-position
 from emdjax.model import emd  # pylint: disable=wrong-import-position
 from emdjax.train import losses, trainer  # pylint: disable=wrong-import-position
-import benchmark  # pylint: disable=wrong-import-position  (its synthetic split)
 
 
 def step_ops(merge: bool) -> dict:
@@ -65,7 +64,7 @@ def sampler(search: str, calls: int = 30) -> dict:
   vc = dataclasses.replace(e.voxel, subdivide=voxel.subdivision_for(
       SimConfig(grid=21).spacing, e.voxel))
   ac = data_config.AugmentConfig(candidate_search=search)
-  split = benchmark._synthetic_split(21, 2000, 0)  # pylint: disable=protected-access
+  split = common.synthetic_split(21, 2000, 0)
   f = jax.jit(augment.sample_batch, static_argnums=(2, 3))
   whiles = f.lower(jax.random.key(0), split, vc, ac).as_text().count("stablehlo.while")
   jax.block_until_ready(f(jax.random.key(0), split, vc, ac))
