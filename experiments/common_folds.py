@@ -17,15 +17,12 @@ with ``--figures`` one picture per planner (start, goal, prediction, executed).
 from __future__ import annotations
 
 import os
-import sys
 
 from absl import app, flags, logging
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from emdjax import pretrained  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.eval import fold_planning, tables  # pylint: disable=g-import-not-at-top,wrong-import-position
-from emdjax.plan import config as plan_config  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax import pretrained
+from emdjax.eval import fold_planning, tables
+from emdjax.plan import config as plan_config
 
 _RUN = flags.DEFINE_string("run", None, "Training workdir (or --pretrained).")
 _DATA = flags.DEFINE_string("data", None, "The run's dataset (its SimConfig makes the folds).")

@@ -18,13 +18,10 @@ An existing model directory is refused unless ``--overwrite``.
 from __future__ import annotations
 
 import os
-import sys
 
 from absl import app, flags, logging
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
-from emdjax import pretrained  # pylint: disable=g-import-not-at-top,wrong-import-position
+from emdjax import pretrained
 
 _RUN = flags.DEFINE_string("run", None, "Training workdir (experiments/train.py).",
                            required=True)
