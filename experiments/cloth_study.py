@@ -59,7 +59,35 @@ def _checks():
     _cli.refuse(f"--screen_tasks ({_SCREEN.value}) must be below --tasks ({_TASKS.value})")
   if not _EPS.value > 0 or not _EXTRA.value >= 0:
     _cli.refuse("--eps must be > 0 and --extra_settle_s >= 0")
-  _cli.new_tables(_OUT.value, [_STEM.value], _OVERWRITE.value)
+  _cli.new_tables(_OUT.value, [_STEM.value] + ([_STEM.value + "_screen"] if _SCREEN.value
+                                                else []), _OVERWRITE.value)
+
+
+_HEADER = ["setting", "tasks", "spread binary", "spread max", "spread RMS (cm)",
+           "rerun floor binary", "first step vs flat", "half fold columns", "top layer",
+           "+settle columns", "+settle top", "fall (s)", "landing vs first (cm)",
+           "world-steps/s"]
+
+
+def _row(name: str, r: dict, ref_corner: np.ndarray) -> list:
+  """One table row of a ``cloth_study.study`` result."""
+  corner = np.asarray(r["folds"]["drop"]["corner_m"])
+  s, f = r["spread"], r["folds"]
+  return [name, s["tasks"], s["binary"]["mean"], s["binary"]["max"], 100 * s["vertex_rms_m"],
+          r["rerun"]["binary_error"]["mean"] if "rerun" in r else "-",
+          s["first_step_change"], f["half_fold"]["columns"], f["half_fold"]["top_layer"],
+          f["half_fold_settled"]["columns"], f["half_fold_settled"]["top_layer"],
+          f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref_corner)), 2),
+          round(s["world_steps_per_s"], 1)]
+
+
+def _admissibility_note(results: dict, reference: str) -> str:
+  """Which settings ``cloth_study.admissible`` lets through, and why not the others."""
+  parts = []
+  for name, r in results.items():
+    failed = [k for k, ok in cloth_study.admissible(r, results[reference]).items() if not ok]
+    parts.append(f"{name}: " + (f"no ({', '.join(failed)})" if failed else "yes"))
+  return f"Admissible against {reference}: " + "; ".join(parts) + "."
 
 
 def _study_all(configs_, tasks, sequences, folds=None):
@@ -79,10 +107,6 @@ def main(argv):
   del argv
   configs_ = [cloth_study.parse_setting(s) for s in _SETTINGS.value]
   names = [cloth_study.label(c) for c in configs_]
-  header = ["setting", "tasks", "spread binary", "spread max", "spread RMS (cm)",
-            "rerun floor binary", "first step vs flat", "half fold columns", "top layer",
-            "+settle columns", "+settle top", "fall (s)", "landing vs first (cm)",
-            "world-steps/s"]
   screened = {}
   if _SCREEN.value:
     print(f"screening {len(configs_)} settings on {_SCREEN.value} tasks", flush=True)
@@ -94,6 +118,14 @@ def main(argv):
             f"fall {f['drop']['fall_s']} s/manip "
             f"{cloth_study.cost_per_manipulation(r):.2f} "
             f"{cloth_study.admissible(r, screened[names[0]])}", flush=True)
+    # The screen's own table first: a run cut off during the second pass keeps it.
+    ref = np.asarray(screened[names[0]]["folds"]["drop"]["corner_m"])
+    tables.write(_OUT.value, _STEM.value + "_screen",
+                 f"Cloth settings screened on {_SCREEN.value} tasks", _HEADER,
+                 [_row(n, r, ref) for n, r in screened.items()],
+                 tables.provenance([_SEED.value], extra={"backend": "cpu",
+                                                         "tasks": _SCREEN.value}),
+                 [_admissibility_note(screened, names[0])], _OVERWRITE.value)
     final = cloth_study.finalists(screened, names[0], _FINALISTS.value)
     print("finalists:", final, flush=True)
     pick = [names.index(n) for n in final]
@@ -111,15 +143,7 @@ def main(argv):
   for config, r, book in listed:
     name = cloth_study.label(config)
     book[name] = {"config": dataclasses.asdict(config), **r}
-    corner = np.asarray(r["folds"]["drop"]["corner_m"])
-    s, f = r["spread"], r["folds"]
-    rows.append([name, s["tasks"], s["binary"]["mean"], s["binary"]["max"],
-                 100 * s["vertex_rms_m"],
-                 r["rerun"]["binary_error"]["mean"] if "rerun" in r else "-",
-                 s["first_step_change"], f["half_fold"]["columns"], f["half_fold"]["top_layer"],
-                 f["half_fold_settled"]["columns"], f["half_fold_settled"]["top_layer"],
-                 f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref)), 2),
-                 round(s["world_steps_per_s"], 1)])
+    rows.append(_row(name, r, ref))
     print(rows[-1], flush=True)
   first = cloth_study.label(configs_[0])
   chosen = cloth_study.choose(results, first)
@@ -145,7 +169,7 @@ def main(argv):
            f"{cloth_study.MAX_COST}x its cost per manipulation; of those the smallest spread): "
            f"**{chosen}**."]
   paths = tables.write(_OUT.value, _STEM.value, "Cloth settings: repeatability and behaviour",
-                       header, rows, prov, notes, _OVERWRITE.value)
+                       _HEADER, rows, prov, notes, _OVERWRITE.value)
   paths.append(tables.write_json(f"{_OUT.value}/{_STEM.value}.json",
                                  {"results": results, "screened": screen_only,
                                   "chosen": chosen,

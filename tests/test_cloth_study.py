@@ -49,6 +49,27 @@ def test_choose_does_not_modify_results():
   assert results == before
 
 
+def test_finalists_are_the_reference_then_the_calmest_admissible():
+  results = {"ref": _result(0.02), "calm": _result(0.004), "calmer": _result(0.002),
+             "calmest_but_hump": _result(0.0005, fold_cols=400), "mild": _result(0.01)}
+  assert cloth_study.finalists(results, "ref", 2) == ["ref", "calmer", "calm"]
+  assert cloth_study.finalists(results, "ref", 9) == ["ref", "calmer", "calm", "mild"]
+  assert cloth_study.finalists(results, "ref", 0) == ["ref"]
+  with pytest.raises(ValueError, match="count must be"):
+    cloth_study.finalists(results, "ref", -1)
+  with pytest.raises(ValueError, match="reference 'missing'"):
+    cloth_study.finalists(results, "missing", 1)
+
+
+def test_launcher_refuses_a_screen_as_large_as_the_study(tmp_path):
+  proc = subprocess.run([sys.executable, str(ROOT / "experiments" / "cloth_study.py"),
+                         "--tasks=10", "--screen_tasks=10", f"--out={tmp_path}"],
+                        capture_output=True, text=True, timeout=120)
+  assert proc.returncode != 0
+  assert "--screen_tasks (10) must be below --tasks (10)" in proc.stderr
+  assert not list(tmp_path.iterdir())
+
+
 def test_spread_grows_with_the_perturbation():
   # A 7 x 7 cloth: a 1 mm perturbation moves the outcome more than a 1e-12 m one.
   config = SimConfig(grid=7)
