@@ -20,7 +20,7 @@ import os
 
 from absl import app, flags, logging
 
-from emdjax import pretrained
+from emdjax import _cli, pretrained
 from emdjax.eval import fold_planning, tables
 from emdjax.plan import config as plan_config
 
@@ -60,6 +60,14 @@ def _checks():
     raise app.UsageError("--shipped_tasks needs --pretrained")
   if _MAX_STEPS.value is not None and _MAX_STEPS.value < 1:
     raise app.UsageError(f"--max_steps must be >= 1, got {_MAX_STEPS.value}")
+  outputs = [os.path.join(_OUT.value, f"{_STEM.value}.{e}") for e in ("md", "csv", "json")]
+  if _FIGURES.value:
+    outputs += [os.path.join(_OUT.value, f"{_STEM.value}_{p}.png") for p in _PLANNERS.value]
+  if not _OVERWRITE.value:
+    try:
+      tables.refuse_existing(outputs)
+    except FileExistsError as e:
+      raise app.UsageError(str(e)) from e
   try:
     fold_planning.check_planners(_PLANNERS.value)
     fold_names = folds.check_names(folds.names() if _FOLDS.value is None else _FOLDS.value)
@@ -74,14 +82,6 @@ def _checks():
         raise ValueError(f"no validation-best checkpoint in --run={_RUN.value!r}")
   except (ValueError, OSError, pretrained.PretrainedFileError) as e:
     raise app.UsageError(str(e)) from e
-  outputs = [os.path.join(_OUT.value, f"{_STEM.value}.{e}") for e in ("md", "csv", "json")]
-  if _FIGURES.value:
-    outputs += [os.path.join(_OUT.value, f"{_STEM.value}_{p}.png") for p in _PLANNERS.value]
-  if not _OVERWRITE.value:
-    try:
-      tables.refuse_existing(outputs)
-    except FileExistsError as e:
-      raise app.UsageError(str(e)) from e
   return fold_names
 
 
@@ -148,4 +148,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

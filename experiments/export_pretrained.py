@@ -21,7 +21,7 @@ import os
 
 from absl import app, flags, logging
 
-from emdjax import pretrained
+from emdjax import _cli, pretrained
 
 _RUN = flags.DEFINE_string("run", None, "Training workdir (experiments/train.py).",
                            required=True)
@@ -51,24 +51,24 @@ def _checks():
   target = os.path.join(_OUT.value, _NAME.value)
   if os.path.exists(target) and not _OVERWRITE.value:
     raise app.UsageError(f"{target} exists; pass --overwrite to replace it")
-  if not checkpoint.steps(_RUN.value, "best"):
-    raise app.UsageError(f"no validation-best checkpoint in --run={_RUN.value!r}")
+  if _WALL.value is not None and not _WALL.value > 0:
+    raise app.UsageError(f"--train_wall_s must be > 0, got {_WALL.value}")
   try:
-    meta = dataset.load_meta(_DATA.value)
-    dataset.split_range(meta, "test")
     kinds = tasks_lib.parse_kinds(_TASKS.value) if _TASKS.value else ()
     fold_names = folds.names() if _FOLDS.value is None else tuple(_FOLDS.value)
     if fold_names:
       folds.check_names(fold_names)
+    meta = dataset.load_meta(_DATA.value)
+    dataset.split_range(meta, "test")
   except (OSError, ValueError) as e:
     raise app.UsageError(str(e)) from e
+  if not checkpoint.steps(_RUN.value, "best"):
+    raise app.UsageError(f"no validation-best checkpoint in --run={_RUN.value!r}")
   if meta.get("complete") is not True:
     raise app.UsageError(f"the dataset at {_DATA.value!r} is not complete")
   if kinds and not os.path.isfile(os.path.join(_DATA.value, "vertices.npy")):
     raise app.UsageError(f"the dataset at {_DATA.value!r} has no vertices.npy (a packed "
                          "copy?); unpack it (emdjax.data.compact.unpack) or pass --tasks=")
-  if _WALL.value is not None and not _WALL.value > 0:
-    raise app.UsageError(f"--train_wall_s must be > 0, got {_WALL.value}")
   return kinds, fold_names
 
 
@@ -123,4 +123,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  _cli.run(main, _checks)

@@ -137,6 +137,21 @@ CASES = [
     ("pack_dataset.py", ["--src={data}", "--dst={out}"], "refusing to overwrite"),
     ("pack_dataset.py", ["--src={data}", "--dst={new}", "--max_file_mb=0"],
      "--max_file_mb must be > 0"),
+    ("cloth_study.py", ["--setting=dampng=0.1", "--out={new}"],
+     "a setting is 'default' or field=value pairs"),
+    ("cloth_study.py", ["--out={out}"], "refusing to overwrite"),
+    ("common_folds.py", ["--run={run}", "--data={data}", "--folds=half_z", "--out={new}"],
+     "unknown folds ['half_z']; known folds: half_x"),
+    ("common_folds.py", ["--run={missing}", "--data={data}", "--out={new}"],
+     "no validation-best checkpoint"),
+    ("common_folds.py", ["--run={run}", "--data={data}", "--out={out}"],
+     "refusing to overwrite"),
+    ("export_pretrained.py", ["--run={missing}", "--data={data}", "--train_command=x",
+                              "--train_device=cpu", "--out={new}"],
+     "no validation-best checkpoint"),
+    ("export_pretrained.py", ["--run={run}", "--data={data}", "--train_command=x",
+                              "--train_device=cpu", "--folds=half_z", "--out={new}"],
+     "unknown folds ['half_z']"),
     ("quickstart.py", ["--grid=2", "--out={new}"], "SimConfig.grid must be an integer >= 3"),
     ("quickstart.py", ["--sequences=4,4", "--out={new}"], "--sequences must be three counts"),
 ]
@@ -147,6 +162,7 @@ OUTPUTS = {
     "region_goal.py": ["region_goal.png"], "search_budget.py": ["search_budget.md"],
     "solver_fidelity.py": ["solver_fidelity.json"], "benchmark.py": ["bench.json"],
     "scaling.py": ["bench.json"], "pack_dataset.py": ["part.bin"],
+    "cloth_study.py": ["cloth_study.md"], "common_folds.py": ["common_folds.md"],
 }
 
 
