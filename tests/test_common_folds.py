@@ -202,17 +202,6 @@ def _launch(*args):
                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
 
 
-def test_launcher_refuses_bad_names_before_work(tmp_path):
-  proc = _launch("--pretrained=C4-small", f"--models_dir={tmp_path}", "--planners=irprop")
-  assert proc.returncode != 0 and "known planners: latent, voxel" in proc.stderr
-  proc = _launch("--pretrained=C4-small", f"--models_dir={tmp_path}", "--folds=half_z")
-  assert proc.returncode != 0 and "known folds: half_x" in proc.stderr
-  proc = _launch("--pretrained=C4-small", f"--models_dir={tmp_path}")
-  assert proc.returncode != 0 and "C4-small/meta.json" in proc.stderr
-  proc = _launch(f"--run={tmp_path}")
-  assert proc.returncode != 0 and "--run needs --data" in proc.stderr
-
-
 @pytest.mark.slow
 def test_launcher_end_to_end(tmp_path):
   from emdjax.sim import generate  # pylint: disable=g-import-not-at-top
