@@ -314,6 +314,65 @@ def test_train_seeds_refuses_bad_seeds_and_workdirs(tmp_path):
     multi.train_seeds(e, [-1], *args, [str(tmp_path / "a")])
 
 
+class _Batch(NamedTuple):
+  s_before: jax.Array
+  action: jax.Array
+  s_after: jax.Array
+
+
+def _tiny_sheet_sampler(tiny):
+  """A sheet and a sampler of it moved by one voxel (as tests/test_trainer.py)."""
+  sheet = jax.numpy.zeros(tiny.voxel_shape).at[:3, :3, 0].set(1.0)
+
+  def sample(sheet, key, batch=4):
+    move = jax.random.randint(key, (batch, 2), -1, 2)
+    after = jax.vmap(lambda d: jax.numpy.roll(sheet, (d[0], d[1]), axis=(0, 1)))(move)
+    action = jax.numpy.concatenate([jax.numpy.zeros((batch, 4)), move.astype(np.float32)], 1)
+    return _Batch(jax.numpy.broadcast_to(sheet, after.shape), action, after)
+
+  return sheet, sample
+
+
+@pytest.mark.slow
+def test_train_seeds_time_limit_and_divergence_as_one_run(tmp_path):
+  # Two seeds stacked on one device, batches sampled ahead: a zero time limit stops
+  # every run after the first call (validated, checkpointed); rerunning resumes to the
+  # end with each seed's numbers alone (trainer.train: the unstacked program). A
+  # non-finite loss in every run ends the loop and names each run.
+  from emdjax.train import checkpoint, trainer  # pylint: disable=g-import-not-at-top
+  from conftest import TINY_MODEL as tiny  # pylint: disable=g-import-not-at-top
+  sheet, sample = _tiny_sheet_sampler(tiny)
+  val = sample(sheet, jax.random.key(7), 12)
+  e = configs.experiment("C4")
+  e = dataclasses.replace(e, model=tiny, train=dataclasses.replace(
+      e.train, num_steps=20, eval_every=20, log_every=10, checkpoint_every=20,
+      steps_per_call=10, learning_rate=1e-3, sample_ahead=3))
+  dirs = [str(tmp_path / "s0"), str(tmp_path / "s1")]
+  one = jax.devices()[:1]
+  out = multi.train_seeds(e, [0, 1], sample, sheet, val, dirs, devices=one, progress=False,
+                          time_limit_s=0.0)
+  assert [(o["step"], o["stopped_early"]) for o in out] == [(10, True), (10, True)]
+  assert all(checkpoint.load_params(d, "best")[1]["best_step"] == 10 for d in dirs)
+  out = multi.train_seeds(e, [0, 1], sample, sheet, val, dirs, devices=one, progress=False)
+  assert [(o["step"], o["stopped_early"]) for o in out] == [(20, False), (20, False)]
+  alone = dataclasses.replace(e, train=dataclasses.replace(e.train, seed=1))
+  trainer.train(alone, sample, sheet, val, str(tmp_path / "alone"), progress=False,
+                time_limit_s=0.0)
+  trainer.train(alone, sample, sheet, val, str(tmp_path / "alone"), progress=False)
+  for kind in ("best", "last"):
+    pa, ma = checkpoint.load_params(str(tmp_path / "alone"), kind)
+    pb, mb = checkpoint.load_params(dirs[1], kind)
+    jax.tree.map(np.testing.assert_array_equal, pa, pb)
+    for key in ("step", "seed", "learning_rate", "plateau", "best_val_loss_s", "best_step"):
+      assert ma[key] == mb[key], (kind, key)
+  longer = dataclasses.replace(e, train=dataclasses.replace(e.train, num_steps=40))
+  with pytest.raises(trainer.TrainingDiverged,
+                     match=r"step 21 \(seed 0\).*step 21 \(seed 1\)"):
+    multi.train_seeds(longer, [0, 1], sample, sheet * np.nan, val, dirs, devices=one,
+                      progress=False)
+  assert all(checkpoint.steps(d, "last") == [10, 20] for d in dirs)
+
+
 @pytest.mark.slow
 def test_multi_seed_steps_with_flat_params_equal_the_tree():
   # Each seed's parameters raveled inside the vmapped steps (what GPUs run by default)
@@ -321,15 +380,7 @@ def test_multi_seed_steps_with_flat_params_equal_the_tree():
   from emdjax.train import trainer  # pylint: disable=g-import-not-at-top
   from conftest import TINY_MODEL as tiny  # pylint: disable=g-import-not-at-top
   e = configs.experiment("C4")
-  sheet = jax.numpy.zeros(tiny.voxel_shape).at[:3, :3, 0].set(1.0)
-
-  def sample(sheet, key, batch=4):
-    move = jax.random.randint(key, (batch, 2), -1, 2)
-    after = jax.vmap(lambda d: jax.numpy.roll(sheet, (d[0], d[1]), axis=(0, 1)))(move)
-    action = jax.numpy.concatenate([jax.numpy.zeros((batch, 4)), move.astype(np.float32)], 1)
-    return types.SimpleNamespace(s_before=jax.numpy.broadcast_to(sheet, after.shape),
-                                 action=action, s_after=after)
-
+  sheet, sample = _tiny_sheet_sampler(tiny)
   mesh = parallel.make_mesh(jax.devices()[:1])
   out = {}
   for flat in (False, True):

@@ -369,7 +369,7 @@ def test_fold_biases_gives_the_same_gradients_and_close_training():
   assert np.mean(np.asarray(m1["state_1"]["bias"]) == np.asarray(m0["state_1"]["bias"])) > 0.9
 
 
-def test_resume_check_reads_fields_missing_from_old_checkpoints_as_defaults():
+def test_resume_check_reads_fields_missing_from_a_stored_config_as_defaults():
   # A checkpoint written before ModelConfig.compute_dtype existed was made with the
   # default (float32): resuming it with the default is fine, with bfloat16 it is not.
   e = configs.experiment("C4")

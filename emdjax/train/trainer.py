@@ -1,31 +1,25 @@
-"""Training of the EM*D net (paper, Training): jitted steps, plateau halving, best keeping.
+"""Training of the EM*D net (paper, Training): state, jitted steps, validation, run files.
 
-``train`` runs one named experiment end to end in a ``workdir``:
+The pieces of one seed's training: its ``TrainState`` and update rule
+(``init_state``, ``make_optimizer``, the learning rate in the optimizer state via
+``optax.inject_hyperparams``, so changing it does not recompile), the jitted steps
+(``make_train_step``; ``make_train_steps``: ``TrainConfig.steps_per_call`` steps in
+one ``lax.scan`` that also samples the batches, the state's buffers donated),
+validation on a whole set (``make_evaluate``), the resume check
+(``check_resumable``), the metrics log (``MetricsLog``) and the inputs of a
+generated dataset (``dataset_inputs``).
 
-- Steps run ``TrainConfig.steps_per_call`` at a time inside one jitted
-  ``lax.scan`` that also samples the batches (``sample_fn(data, key)``), with the
-  state's buffers donated. The batch key of step ``t`` is
-  ``rng.step_key(rng.stream(seed, "augment"), t)``, so the numbers do not depend on
-  how steps are grouped into calls, and a resumed run repeats the uninterrupted one.
-- Every ``eval_every`` steps ``loss_s`` is evaluated on the whole validation set (in
-  fixed-size chunks: one compilation). A strictly lower value is a new best: its
-  parameters are saved as the validation-best checkpoint. After ``patience``
-  evaluations in a row without a new best at the same learning rate, the rate is
-  multiplied by ``lr_decay`` and the counter restarts. The rate lives in the
-  optimizer state (``optax.inject_hyperparams``), so changing it does not recompile.
-- Metrics go to ``workdir/metrics.jsonl`` and ``workdir/curves.png``; a tqdm bar
-  shows steps/s and the latest losses.
-- A non-finite loss stops training with ``TrainingDiverged``; nothing after the last
-  good checkpoint is written.
+The training loop (schedule, plateau halving, best keeping, checkpoints, time limit,
+divergence) is ``emdjax.train.multi.train_seeds``, for one seed or several; ``train``
+and ``train_on_dataset`` run it on one seed and one device, where it steps the state
+with ``make_train_steps``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
-import time
 from typing import TYPE_CHECKING, Any, Callable, NamedTuple
 
 import jax
@@ -38,7 +32,6 @@ from emdjax import rng
 from emdjax.model import emd
 from emdjax.model.config import ModelConfig
 from emdjax.optim import manhattan
-from emdjax.train import checkpoint
 from emdjax.train import losses as losses_lib
 from emdjax.train.config import AUTO_FLAT_PARAMS, TrainConfig
 
@@ -97,8 +90,8 @@ def learning_rate(state: TrainState) -> float:
 
 def set_learning_rate(state: TrainState, value: float) -> TrainState:
   """``state`` with another learning rate (same dtype: no recompilation)."""
-  old = state.opt_state.hyperparams["learning_rate"]
-  hyper = {**state.opt_state.hyperparams, "learning_rate": jnp.asarray(value, old.dtype)}
+  current = state.opt_state.hyperparams["learning_rate"]
+  hyper = {**state.opt_state.hyperparams, "learning_rate": jnp.asarray(value, current.dtype)}
   return state._replace(opt_state=state.opt_state._replace(hyperparams=hyper))
 
 
@@ -233,24 +226,18 @@ def make_train_step(model_config: ModelConfig, train_config: TrainConfig) -> Cal
   return jax.jit(_step_fn(model_config, train_config), donate_argnums=0)
 
 
-def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
-                     sample_fn: Callable, num_steps: int) -> Callable:
-  """Jitted ``train_steps(state, data) -> (state, losses)``: ``num_steps`` steps in a
-  ``lax.scan``, batch ``t`` drawn as ``sample_fn(data, step_key(augment, t))``.
-
-  ``data`` is any pytree (e.g. the training split on the device), passed as an
-  argument so it is not baked into the program; ``state`` is donated. ``losses``
-  holds one value per step: ``{"loss_s": [num_steps], ...}``.
+def steps_body(sample_fn: Callable, num_steps: int, train_config: TrainConfig,
+               k_augment: jax.Array) -> Callable:
+  """``body(state, data, step) -> (state, losses)``: ``num_steps`` applications of the
+  training step ``step`` (``run_steps`` passes it) in a ``lax.scan``, batch ``t`` drawn
+  as ``sample_fn(data, step_key(k_augment, t))``; ``losses`` holds one value per step.
 
   With ``train_config.sample_ahead = K > 0`` the batches of K steps at a time are
   drawn by one ``vmap`` of ``sample_fn`` over those steps' keys before the steps run
   (many small sampling ops become a few large ones); the keys, and so the batches,
-  are those of sampling inside each step. With ``train_config.flat_params`` (resolved
-  for the default backend if "auto") the steps carry the parameters as one flat
-  vector beside M's stacked kernels (``flatten_params``), the same numbers with one
-  update per carried array instead of one per parameter array.
+  are those of sampling inside each step. ``k_augment`` is a seed's "augment" stream
+  key: a constant (``make_train_steps``) or traced (one per seed, ``multi``).
   """
-  k_augment = rng.stream(train_config.seed, "augment")
   ahead = min(train_config.sample_ahead, num_steps)
   unroll = lambda length: min(train_config.scan_unroll, length)
 
@@ -275,7 +262,26 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
       losses = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), losses, tail)
     return state, losses
 
-  body = in_blocks if ahead else sampling_inside
+  return in_blocks if ahead else sampling_inside
+
+
+def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
+                     sample_fn: Callable, num_steps: int) -> Callable:
+  """Jitted ``train_steps(state, data) -> (state, losses)``: ``num_steps`` steps in a
+  ``lax.scan`` (``steps_body``), batch ``t`` drawn as ``sample_fn(data, step_key(augment,
+  t))`` with ``augment`` the "augment" stream of ``train_config.seed``.
+
+  ``data`` is any pytree (e.g. the training split on the device), passed as an
+  argument so it is not baked into the program; ``state`` is donated. ``losses``
+  holds one value per step: ``{"loss_s": [num_steps], ...}``.
+  ``train_config.sample_ahead`` decides how the batches are drawn (``steps_body``).
+  With ``train_config.flat_params`` (resolved for the default backend if "auto") the
+  steps carry the parameters as one flat vector beside M's stacked kernels
+  (``flatten_params``), the same numbers with one update per carried array instead of
+  one per parameter array.
+  """
+  body = steps_body(sample_fn, num_steps, train_config,
+                    rng.stream(train_config.seed, "augment"))
   run = lambda state, data: run_steps(body, state, data, model_config, train_config)
   return jax.jit(run, donate_argnums=0)
 
@@ -382,7 +388,9 @@ class MetricsLog:
 
 def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, workdir: str,
           *, progress: bool = True, time_limit_s: float | None = None) -> dict[str, Any]:
-  """Trains ``experiment`` in ``workdir``, resuming from its last checkpoint if any.
+  """Trains ``experiment`` in ``workdir``, resuming from its last checkpoint if any: the
+  training loop (``emdjax.train.multi.train_seeds``) on the one seed
+  ``experiment.train.seed`` and this process's first device.
 
   Args:
     experiment: the configuration (``emdjax.configs.experiment(name)``, possibly
@@ -403,123 +411,18 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
 
   Returns:
     Summary: ``step``, ``learning_rate``, ``best_val_loss_s``, ``best_step``,
-    ``steps_per_s`` (over the steps of this call, compilation included),
-    ``stopped_early`` (the time limit ended it before ``num_steps``).
+    ``steps_per_s`` (over the steps of this call, compilation included), ``losses``
+    (the loss names), ``stopped_early`` (the time limit ended it before ``num_steps``).
 
   Raises:
     ValueError: ``workdir`` holds a checkpoint of another configuration, or a
       corrupt one.
     TrainingDiverged: a loss became non-finite (last good checkpoint kept).
   """
-  import tqdm  # pylint: disable=g-import-not-at-top
-  mc, tc = experiment.model, experiment.train
-  os.makedirs(workdir, exist_ok=True)
-  config = config_dict(experiment)
-  names = losses_lib.loss_names(tc)
-
-  state = init_state(mc, tc)
-  meta = {"best_val_loss_s": None, "best_step": None, "plateau": 0}
-  resume_step = None
-  if checkpoint.steps(workdir, "last"):
-    stored = checkpoint.load_metadata(workdir, "last")
-    check_resumable(stored.get("config", {}), config, workdir)
-    abstract = jax.eval_shape(lambda: state)
-    items, stored = checkpoint.restore(
-        workdir, "last", {"params": abstract.params,
-                          "train_state": {"step": abstract.step, "opt_state": abstract.opt_state}})
-    emd.check_params(items["params"], mc)
-    state = TrainState(items["train_state"]["step"], items["params"],
-                       items["train_state"]["opt_state"])
-    resume_step = int(state.step)
-    meta = {k: stored[k] for k in meta}
-    checkpoint.delete_after(workdir, "best", resume_step)
-  log = MetricsLog(workdir, resume_step)
-
-  def metadata(step: int) -> dict[str, Any]:
-    return {"experiment": experiment.name, "config": config, "seed": tc.seed, "step": step,
-            "learning_rate": learning_rate(state), **meta, "versions": checkpoint.versions()}
-
-  def save_last(step: int) -> None:
-    checkpoint.save(workdir, "last", step, {
-        "params": state.params,
-        "train_state": {"step": state.step, "opt_state": state.opt_state}}, metadata(step))
-
-  evaluate = make_evaluate(mc, tc.eval_batch_size)
-  runners: dict[int, Callable] = {}
-  step = int(state.step)
-  start_step, start_time = step, time.perf_counter()
-  sums, count, last_log_time = {}, 0, start_time
-  bar = tqdm.tqdm(total=tc.num_steps, initial=step, unit="step", disable=not progress,
-                  dynamic_ncols=True)
-  try:
-    while step < tc.num_steps:
-      n = min(tc.steps_per_call, tc.num_steps - step,
-              *(every - step % every for every in (tc.log_every, tc.eval_every,
-                                                   tc.checkpoint_every)))
-      if n not in runners:
-        runners[n] = make_train_steps(mc, tc, sample_fn, n)
-      state, step_losses = runners[n](state, data)
-      step_losses = jax.device_get(step_losses)
-      bad = [k for k, x in step_losses.items() if not np.all(np.isfinite(x))]
-      if bad:
-        first = min(int(np.argmax(~np.isfinite(step_losses[k]))) for k in bad)
-        good = checkpoint.steps(workdir, "last")
-        raise TrainingDiverged(
-            f"{'/'.join(bad)} became non-finite at step {step + first + 1}; training stopped. "
-            f"Last good checkpoint: " +
-            (f"step {good[-1]} in {workdir}/checkpoints/last" if good else "none"))
-      step += n
-      bar.update(n)
-      out_of_time = (time_limit_s is not None and step < tc.num_steps and
-                     time.perf_counter() - start_time >= time_limit_s)
-      for k, x in step_losses.items():
-        sums[k] = sums.get(k, 0.0) + float(np.sum(x, dtype=np.float64))
-      count += n
-
-      if step % tc.log_every == 0 or step == tc.num_steps or out_of_time:
-        now = time.perf_counter()
-        record = {"step": step, **{k: v / count for k, v in sums.items()},
-                  "learning_rate": learning_rate(state),
-                  "steps_per_s": count / max(now - last_log_time, 1e-9)}
-        log.write(record)
-        bar.set_postfix({k: f"{record[k]:.4g}" for k in sums} | {"lr": f"{record['learning_rate']:.3g}"})
-        sums, count, last_log_time = {}, 0, now
-
-      if step % tc.eval_every == 0 or out_of_time:
-        val_loss = float(evaluate(state.params, val))
-        if not math.isfinite(val_loss):
-          raise TrainingDiverged(f"validation loss_s is {val_loss} at step {step}; stopped "
-                                 f"without saving it")
-        improved = meta["best_val_loss_s"] is None or val_loss < meta["best_val_loss_s"]
-        if improved:
-          meta.update(best_val_loss_s=val_loss, best_step=step, plateau=0)
-        else:
-          meta["plateau"] += 1
-          if meta["plateau"] >= tc.patience:
-            state = set_learning_rate(state, learning_rate(state) * tc.lr_decay)
-            meta["plateau"] = 0
-        log.write({"step": step, "val_loss_s": val_loss, "best_val_loss_s":
-                   meta["best_val_loss_s"], "plateau": meta["plateau"],
-                   "learning_rate": learning_rate(state)})
-        bar.set_postfix({"val": f"{val_loss:.4g}", "best": f"{meta['best_val_loss_s']:.4g}",
-                         "lr": f"{learning_rate(state):.3g}"})
-        if improved:
-          checkpoint.save(workdir, "best", step, {"params": state.params}, metadata(step))
-        log.plot(os.path.join(workdir, "curves.png"))
-
-      if step % tc.checkpoint_every == 0 or step == tc.num_steps or out_of_time:
-        save_last(step)
-      if out_of_time:
-        break
-  finally:
-    bar.close()
-    if log.records:
-      log.plot(os.path.join(workdir, "curves.png"))
-  elapsed = time.perf_counter() - start_time
-  return {"step": step, "learning_rate": learning_rate(state),
-          "best_val_loss_s": meta["best_val_loss_s"], "best_step": meta["best_step"],
-          "steps_per_s": (step - start_step) / max(elapsed, 1e-9), "losses": names,
-          "stopped_early": step < tc.num_steps}
+  from emdjax.train import multi  # pylint: disable=g-import-not-at-top
+  return multi.train_seeds(experiment, [experiment.train.seed], sample_fn, data, val,
+                           [workdir], devices=jax.local_devices()[:1], progress=progress,
+                           time_limit_s=time_limit_s)[0]
 
 
 class DatasetInputs(NamedTuple):
@@ -583,7 +486,8 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
   Returns:
     ``train``'s summary, plus ``num_val`` (validation examples).
   """
-  inputs = dataset_inputs(experiment, data_dir, augment_config)
-  summary = train(inputs.experiment, inputs.sample_fn, jax.device_put(inputs.train_split),
-                  inputs.val, workdir, progress=progress, time_limit_s=time_limit_s)
-  return {**summary, "num_val": inputs.num_val}
+  from emdjax.train import multi  # pylint: disable=g-import-not-at-top
+  return multi.train_seeds_on_dataset(experiment, [experiment.train.seed], data_dir,
+                                      [workdir], augment_config,
+                                      devices=jax.local_devices()[:1], progress=progress,
+                                      time_limit_s=time_limit_s)[0]
