@@ -86,6 +86,24 @@ def _checks():
   if _TIME_LIMIT.value is not None and not _TIME_LIMIT.value >= 0:
     _cli.refuse(f"--time_limit_s must be >= 0, got {_TIME_LIMIT.value}")
   _cli.dataset(_DATA.value)
+  _resumable_workdir()
+
+
+def _resumable_workdir():
+  """Refuses a workdir whose checkpoint is of another configuration (the loop would
+  refuse it too, but after loading the dataset)."""
+  from emdjax.train import checkpoint  # pylint: disable=g-import-not-at-top
+  level = logging.get_verbosity()
+  logging.set_verbosity(logging.ERROR)  # orbax narrates opening a checkpoint
+  try:
+    if not checkpoint.steps(_WORKDIR.value, "last"):
+      return
+    stored = _cli.check(checkpoint.load_metadata, _WORKDIR.value, "last")
+  finally:
+    logging.set_verbosity(level)
+  e = _cli.check(trainer.for_dataset, build_experiment(_CONFIG.value), _DATA.value)
+  _cli.check(trainer.check_resumable, stored.get("config", {}), trainer.config_dict(e),
+             _WORKDIR.value)
 
 
 def main(argv):

@@ -71,6 +71,7 @@ CASES = [
     ("train.py", ["--num_steps=0", "--data={data}", "--workdir={new}"],
      "TrainConfig.num_steps must be an integer >= 1"),
     ("train.py", ["--data={data}"], "Flag --workdir must have a value"),
+    ("train.py", ["--data={data}", "--workdir={last}"], "is of another configuration"),
     ("generate_data.py", ["--out={new}", "--grid=2"], "SimConfig.grid must be an integer >= 3"),
     ("generate_data.py", ["--out={new}", "--batch_size=0"], "--batch_size must be >= 1"),
     ("generate_data.py", ["--out={data}", "--grid=5"], "holds a different dataset"),
@@ -185,10 +186,23 @@ def _snapshot(out):
   return {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
 
 
+def _run_with_last_checkpoint(run, root):
+  """A workdir whose resumable ("last") checkpoint holds ``run``'s tiny C4: training
+  another configuration there must be refused."""
+  from emdjax.eval import runs  # pylint: disable=g-import-not-at-top
+  from emdjax.train import checkpoint, trainer  # pylint: disable=g-import-not-at-top
+  exp, params, _ = runs.load_run(run, "best")
+  checkpoint.save(str(root), "last", 0, {"params": params},
+                  {"experiment": exp.name, "config": trainer.config_dict(exp), "seed": 0,
+                   "step": 0})
+  return root
+
+
 @pytest.fixture(scope="module")
 def refusals(flat_data, tiny_run, tmp_path_factory):
   """Every case run once (forked, see the module docstring): its exit status, stdout,
   stderr, seconds, and whether it left its paths as they were."""
+  last = str(_run_with_last_checkpoint(tiny_run, tmp_path_factory.mktemp("last")))
   cases, paths = [], []
   for k, (script, flags, _) in enumerate(CASES):
     base = tmp_path_factory.mktemp(f"refusal{k}")
@@ -196,7 +210,7 @@ def refusals(flat_data, tiny_run, tmp_path_factory):
     paths.append((out, new, _snapshot(out)))
     cases.append({"script": os.path.join(ROOT, "experiments", script),
                   "args": [f.format(data=flat_data, run=tiny_run, out=out, new=new,
-                                    missing=MISSING) for f in flags],
+                                    missing=MISSING, last=last) for f in flags],
                   "stdout": str(base / "stdout"), "stderr": str(base / "stderr")})
   proc = subprocess.run([sys.executable, "-c", _FORK_RUNNER], input=json.dumps(cases),
                         cwd=ROOT, capture_output=True, text=True, timeout=1800,

@@ -435,6 +435,18 @@ class DatasetInputs(NamedTuple):
   sample_fn: Callable  # (split, key) -> batch: the paper's sampler
 
 
+def for_dataset(experiment: Experiment, data_dir: str) -> Experiment:
+  """``experiment`` with the voxel subdivision its run on the dataset at ``data_dir``
+  uses (``dataset_inputs``): set from the grid spacing of the first (flat) state of the
+  training split, read memory-mapped."""
+  from emdjax.data import dataset, voxel  # pylint: disable=g-import-not-at-top
+  first = np.asarray(dataset.load(data_dir, "train").vertices[0, 0], np.float64)
+  spacing = float(np.linalg.norm(first[1] - first[0]))
+  subdivide = voxel.subdivision_for(spacing, experiment.voxel)
+  return dataclasses.replace(
+      experiment, voxel=dataclasses.replace(experiment.voxel, subdivide=subdivide))
+
+
 def dataset_inputs(experiment: Experiment, data_dir: str,
                    augment_config: Any = None) -> DatasetInputs:
   """The training split, validation examples and sampler of a generated dataset.
@@ -452,11 +464,7 @@ def dataset_inputs(experiment: Experiment, data_dir: str,
     augment.check_failure_radius(augment_config,
                                  sim_config_lib.SimConfig.from_dict(sim).grasp_reach)
   train_split = dataset.load(data_dir, "train")
-  first = np.asarray(train_split.vertices[0, 0], np.float64)
-  spacing = float(np.linalg.norm(first[1] - first[0]))
-  subdivide = voxel.subdivision_for(spacing, experiment.voxel)
-  experiment = dataclasses.replace(
-      experiment, voxel=dataclasses.replace(experiment.voxel, subdivide=subdivide))
+  experiment = for_dataset(experiment, data_dir)
   voxel_config = experiment.voxel
   val_split = jax.device_put(dataset.load(data_dir, "validation"))
   num_val = augment.num_examples(val_split)
