@@ -96,10 +96,6 @@ _CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts:
 _SAMPLE_AHEAD = flags.DEFINE_list("sample_ahead", ["0"], "train/train_parts: TrainConfig."
                                    "sample_ahead values of the whole-step rows (0: each "
                                    "step samples its own batch)")
-_MERGE_PULLBACKS = flags.DEFINE_list("merge_pullbacks", ["1"], "train: TrainConfig."
-                                     "merge_pullbacks values of the rows (1: loss_c's "
-                                     "pullback through M vmapped with loss_s's; 0: "
-                                     "two passes)")
 _FLAT_PARAMS = flags.DEFINE_list("flat_params", ["auto"], "train/kernels: TrainConfig."
                                  "flat_params values of the rows (1: the steps carry the "
                                  "parameters as one flat vector; 0: as the tree; auto: "
@@ -149,8 +145,8 @@ def _step_settings():
   return train.StepSettings(
       steps_per_call=_STEPS_PER_CALL.value, conv_impl=_CONV_IMPL.value,
       compute_dtype=_COMPUTE_DTYPE.value, sample_ahead=_SAMPLE_AHEAD.value,
-      merge_pullbacks=_MERGE_PULLBACKS.value, candidate_search=_CANDIDATE_SEARCH.value,
-      flat_params=_FLAT_PARAMS.value, fold_biases=_FOLD_BIASES.value, seeds=_SEEDS.value)
+      candidate_search=_CANDIDATE_SEARCH.value, flat_params=_FLAT_PARAMS.value,
+      fold_biases=_FOLD_BIASES.value, seeds=_SEEDS.value)
 
 
 def _plan_sweep():

@@ -46,12 +46,8 @@ _CONV_IMPL = flags.DEFINE_enum("conv_impl", None, list(CONV_IMPLS),
 _COMPUTE_DTYPE = flags.DEFINE_enum("compute_dtype", None, list(COMPUTE_DTYPES),
                                    "operand dtype of E/D/M products (default float32; "
                                    "bfloat16 changes the numbers)")
-_UNROLL = flags.DEFINE_integer("scan_unroll", None, "lax.scan unroll of a call's steps")
 _SAMPLE_AHEAD = flags.DEFINE_integer("sample_ahead", None, "sample the batches of this "
                                      "many steps in one vmapped call (speed only)")
-_MERGE = flags.DEFINE_boolean("merge_pullbacks", None, "loss_c's pullback through M in "
-                               "one vmapped pass with loss_s's (default on; speed only, "
-                               "float rounding differs)")
 _TIME_LIMIT = flags.DEFINE_float("time_limit_s", None, "stop cleanly (validate, checkpoint) "
                                  "after this many seconds; rerun to resume")
 
@@ -70,8 +66,8 @@ def build_experiment(name: str):
   train = _replace(e.train, num_steps=_NUM_STEPS.value, eval_every=_EVAL_EVERY.value,
                    log_every=_LOG_EVERY.value, checkpoint_every=_CKPT_EVERY.value,
                    steps_per_call=_STEPS_PER_CALL.value, patience=_PATIENCE.value,
-                   learning_rate=_LR.value, seed=_SEED.value, scan_unroll=_UNROLL.value,
-                   sample_ahead=_SAMPLE_AHEAD.value, merge_pullbacks=_MERGE.value)
+                   learning_rate=_LR.value, seed=_SEED.value,
+                   sample_ahead=_SAMPLE_AHEAD.value)
   return dataclasses.replace(e, model=model, train=train,
                              voxel=_replace(e.voxel, shape=shape))
 

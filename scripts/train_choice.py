@@ -1,10 +1,12 @@
 """Prints the train.py flags of the fastest whole training step a train_parts run timed.
 
-Usage: python3 scripts/train_choice.py LOG  ->  "--conv_impl=gemm --scan_unroll=1"
+Usage: python3 scripts/train_choice.py LOG  ->  "--conv_impl=gemm --sample_ahead=200"
 LOG: the benchmark's stdout (one JSON object a line; other lines are skipped) or its
---out JSON. Prints nothing when LOG has no whole-step rows. Used by gpu_pipeline.sh.
-Only float32 rows count: the flags it prints change speed, never the numbers, and a
-bfloat16 step (ModelConfig.compute_dtype) computes other numbers.
+--out JSON. Prints --conv_impl, and --sample_ahead where the fastest row samples ahead;
+nothing when LOG has no whole-step rows. Used by gpu_pipeline.sh. Only float32 rows
+count: the flags it prints change speed, never the numbers, and a bfloat16 step
+(ModelConfig.compute_dtype) computes other numbers. Rows that name a scan_unroll other
+than 1 are skipped: the training step scans with unroll 1.
 """
 import json
 import sys
@@ -26,8 +28,9 @@ def rows(path):
 
 steps = [r for r in rows(sys.argv[1])
          if str(r.get("part", "")).startswith("train step") and "conv_impl" in r
-         and r.get("compute_dtype", "float32") == "float32"]
+         and r.get("compute_dtype", "float32") == "float32"
+         and r.get("scan_unroll", 1) == 1]
 if steps:
   best = min(steps, key=lambda r: r["ms"])
   ahead = f" --sample_ahead={best['sample_ahead']}" if best.get("sample_ahead") else ""
-  print(f"--conv_impl={best['conv_impl']} --scan_unroll={best['scan_unroll']}{ahead}")
+  print(f"--conv_impl={best['conv_impl']}{ahead}")

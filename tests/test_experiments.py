@@ -176,27 +176,30 @@ def test_train_choice_picks_the_fastest_whole_step(tmp_path):
   log = tmp_path / "parts.log"
   rows = [{"task": "train_parts", "part": "sample_batch", "ms": 0.1},
           {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 9.0,
-           "conv_impl": "xla", "scan_unroll": 1},
+           "conv_impl": "xla"},
           {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 4.0,
-           "conv_impl": "gemm", "scan_unroll": 4},
+           "conv_impl": "gemm"},
           # faster, but bfloat16 changes the numbers: never chosen
           {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 2.0,
-           "conv_impl": "gemm", "scan_unroll": 1, "compute_dtype": "bfloat16"},
+           "conv_impl": "gemm", "compute_dtype": "bfloat16"},
+          # faster, but a scan unroll the training step does not run: skipped
+          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 1.0,
+           "conv_impl": "xla", "scan_unroll": 4},
           {"task": "train_parts", "part": "encoder fwd", "ms": 0.01, "conv_impl": "xla"}]
   log.write_text("W1212 a warning line\n" + "\n".join(map(json.dumps, rows)) + "\n| table |\n")
   script = os.path.join(ROOT, "scripts", "train_choice.py")
   run = lambda p: subprocess.run([sys.executable, script, str(p)], capture_output=True,
                                  text=True, check=True).stdout.strip()
-  assert run(log) == "--conv_impl=gemm --scan_unroll=4"
+  assert run(log) == "--conv_impl=gemm"
   out = tmp_path / "parts.json"
-  out.write_text(json.dumps({"task": "train_parts", "rows": rows[:4]}))
-  assert run(out) == "--conv_impl=gemm --scan_unroll=4"
+  out.write_text(json.dumps({"task": "train_parts", "rows": rows[:5]}))
+  assert run(out) == "--conv_impl=gemm"
   (tmp_path / "none.log").write_text("no rows yet\n")
   assert run(tmp_path / "none.log") == ""
   ahead = rows + [{"task": "train_parts", "part": "train step (sampling + grads + update)",
-                   "ms": 3.0, "conv_impl": "gemm", "scan_unroll": 1, "sample_ahead": 100}]
+                   "ms": 3.0, "conv_impl": "gemm", "sample_ahead": 100}]
   (tmp_path / "ahead.json").write_text(json.dumps({"rows": ahead}))
-  assert run(tmp_path / "ahead.json") == "--conv_impl=gemm --scan_unroll=1 --sample_ahead=100"
+  assert run(tmp_path / "ahead.json") == "--conv_impl=gemm --sample_ahead=100"
 
 
 @pytest.mark.slow
@@ -264,15 +267,14 @@ def test_benchmark_plan_task_writes_its_rows(tmp_path):
 
 
 @pytest.mark.slow
-def test_benchmark_train_task_times_each_sample_ahead_and_merge(tmp_path):
+def test_benchmark_train_task_times_each_sample_ahead(tmp_path):
   out = tmp_path / "train.json"
   _run("benchmark.py", "--task=train", "--grid=5", "--steps_per_call=2", "--repeats=1",
-       "--conv_impl=gemm", "--sample_ahead=0,2", "--merge_pullbacks=1,0",
-       "--candidate_search=all", *TINY_MODEL, f"--out={out}")
+       "--conv_impl=gemm", "--sample_ahead=0,2", "--candidate_search=all", *TINY_MODEL,
+       f"--out={out}")
   rows = json.load(open(out))["rows"]
-  assert [(r["task"], r["sample_ahead"], r["merge_pullbacks"], r["steps_per_call"])
-          for r in rows] == [("train", 0, True, 2), ("train", 0, False, 2),
-                             ("train", 2, True, 2), ("train", 2, False, 2)]
+  assert [(r["task"], r["sample_ahead"], r["steps_per_call"]) for r in rows] == [
+      ("train", 0, 2), ("train", 2, 2)]
   assert {r["candidate_search"] for r in rows} == {"all"}
   assert {r["flat_params"] for r in rows} == {False}  # "auto", as this CPU resolves it
   assert {r["config"] for r in rows} == {"C4 features=2,2,2,2,2,4"}  # the sizes named

@@ -60,12 +60,10 @@ def _close(a, b):
   jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-7), a, b)
 
 
-@pytest.mark.parametrize("names,merge", [(("s", "c"), True), (("s", "c"), False),
-                                         (("s", "r"), True)])
-def test_loss_grads_equal_separate_gradients(params, names, merge):
+@pytest.mark.parametrize("names", [("s", "c"), ("s", "r")])
+def test_loss_grads_equal_separate_gradients(params, names):
   batch = _batch()
-  got, grads = jax.jit(losses.loss_grads, static_argnums=(2, 3, 4))(params, batch, TINY,
-                                                                   names, merge)
+  got, grads = jax.jit(losses.loss_grads, static_argnums=(2, 3))(params, batch, TINY, names)
   fields = ("s_before", "action", "s_after")
   # The references run jitted: op by op, their compiles take a minute.
   ref_s = jax.jit(lambda p: _mean(losses.loss_s, p, batch, *fields))

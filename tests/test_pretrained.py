@@ -184,6 +184,18 @@ def test_shipped_models_fit_the_limits_and_their_hashes():
     assert meta["training"]["command"] and meta["training"]["device"]
 
 
+def test_shipped_model_loads_with_its_stored_speed_only_fields():
+  # C4-small's meta.json names merge_pullbacks and scan_unroll, which TrainConfig lacks
+  # (speed-only: dropped on read).
+  meta = pretrained.load_meta("C4-small")
+  assert {"merge_pullbacks", "scan_unroll"} <= set(meta["experiment"]["train"])
+  exp, params = pretrained.load("C4-small")
+  stored = dict(meta["experiment"]["train"])
+  del stored["merge_pullbacks"], stored["scan_unroll"]
+  assert exp.name == "C4-small" and dataclasses.asdict(exp.train) == stored
+  assert params["manipulator"]
+
+
 def test_quickstart_names_a_missing_model(tmp_path):
   proc = _launch("quickstart.py", f"--models_dir={tmp_path}", "--model=nothing_here",
                  f"--out={tmp_path / 'out'}", check=False)

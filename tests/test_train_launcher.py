@@ -27,15 +27,15 @@ def test_launcher_trains_and_resumes(flat_data, tmp_path):
   common = _tiny_run_flags(flat_data, tmp_path)
   first = _run(*common, "--num_steps=4")
   assert first.returncode == 0, first.stderr[-3000:]
-  # Resumed with M's two pullbacks in two passes (a speed-only field: allowed).
-  second = _run(*common, "--num_steps=8", "--nomerge_pullbacks")
+  # Resumed with the batches sampled ahead (a speed-only field: allowed).
+  second = _run(*common, "--num_steps=8", "--sample_ahead=2")
   assert second.returncode == 0, second.stderr[-3000:]
   assert "done: step=8" in second.stdout
   records = [json.loads(l) for l in open(tmp_path / "run" / "metrics.jsonl")]
   assert [r["step"] for r in records if "val_loss_s" in r] == [4, 8]
   params, meta = checkpoint.load_params(str(tmp_path / "run"))
   assert meta["config"]["model"]["features"] == [4, 4, 4, 4, 4, 8]
-  assert meta["config"]["train"]["merge_pullbacks"] is False
+  assert meta["config"]["train"]["sample_ahead"] == 2
   assert os.path.isfile(tmp_path / "run" / "curves.png")
 
 

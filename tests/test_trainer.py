@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from emdjax import configs
+from emdjax.eval import runs
 from emdjax.model import emd
 from emdjax.train import checkpoint, trainer
+from emdjax.train import config as train_config
 from emdjax.train import losses as losses_lib
 
 from conftest import TINY_MODEL as TINY
@@ -195,17 +197,6 @@ def test_time_limit_stops_cleanly_and_resumes(tmp_path):
 
 
 @pytest.mark.slow
-def test_scan_unroll_gives_the_same_numbers(tmp_path):
-  a = _experiment(num_steps=10)
-  b = _experiment(num_steps=10, scan_unroll=5)
-  trainer.train(a, sheet_sample, SHEET, VAL, str(tmp_path / "a"), progress=False)
-  trainer.train(b, sheet_sample, SHEET, VAL, str(tmp_path / "b"), progress=False)
-  pa, _ = checkpoint.load_params(str(tmp_path / "a"), "last")
-  pb, _ = checkpoint.load_params(str(tmp_path / "b"), "last")
-  jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=0, atol=1e-6), pa, pb)
-
-
-@pytest.mark.slow
 def test_sample_ahead_draws_the_same_batches_and_numbers():
   # 7 steps in blocks of 3 (two blocks and a remainder of one) against sampling
   # inside each step: the same keys, so the same batches, losses and parameters.
@@ -384,16 +375,31 @@ def test_resume_check_reads_fields_missing_from_a_stored_config_as_defaults():
 
 
 def test_resume_check_allows_the_rounding_only_fields():
-  # conv_impl, merge_pullbacks, flat_params and fold_biases change speed and float
-  # rounding, not the function: a run may resume with the other value; a field that
-  # changes the numbers may not.
+  # conv_impl, flat_params and fold_biases change speed and float rounding, not the
+  # function: a run may resume with the other value; a field that changes the numbers
+  # may not.
   e = configs.experiment("C4")
   stored = trainer.config_dict(e)
-  train = dataclasses.replace(e.train, merge_pullbacks=False, flat_params=False,
-                              fold_biases=False)
+  train = dataclasses.replace(e.train, flat_params=False, fold_biases=False)
   other = dataclasses.replace(e, train=train,
                               model=dataclasses.replace(e.model, conv_impl="xla"))
   trainer.check_resumable(stored, trainer.config_dict(other), "wd")
   lr = dataclasses.replace(e, train=dataclasses.replace(e.train, learning_rate=1e-4))
   with pytest.raises(ValueError, match="train.learning_rate"):
     trainer.check_resumable(stored, trainer.config_dict(lr), "wd")
+
+
+@pytest.mark.parametrize("merge,unroll", [(True, 1), (False, 4)])
+def test_stored_speed_only_fields_are_read(merge, unroll):
+  # A stored train section may name merge_pullbacks and scan_unroll (speed-only, not
+  # TrainConfig fields), at any value: dropped on read, for resuming and for loading.
+  e = configs.experiment("C4")
+  stored = trainer.config_dict(e)
+  stored["train"].update(merge_pullbacks=merge, scan_unroll=unroll)
+  assert set(train_config.SPEED_ONLY_STORED_FIELDS) <= set(stored["train"])
+  trainer.check_resumable(stored, trainer.config_dict(e), "wd")
+  assert runs.experiment_from_dict(stored) == e
+  lr = dataclasses.replace(e, train=dataclasses.replace(e.train, learning_rate=1e-4))
+  with pytest.raises(ValueError, match="train.learning_rate") as err:
+    trainer.check_resumable(stored, trainer.config_dict(lr), "wd")
+  assert "merge_pullbacks" not in str(err.value) and "scan_unroll" not in str(err.value)

@@ -71,10 +71,10 @@ def kernels_task(e, *, target: str, grids: Sequence[str], batch_size: int,
         jax.ShapeDtypeStruct((2000, 4, grid * grid, 3), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3, 6), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3), jnp.int32)), sharding)
-    for k, impl, cd, ahead, merge, search, flat, fold in itertools.product(
+    for k, impl, cd, ahead, search, flat, fold in itertools.product(
         map(int, steps.steps_per_call), steps.conv_impl, steps.compute_dtype,
-        map(int, steps.sample_ahead), [bool(int(m)) for m in steps.merge_pullbacks],
-        steps.candidate_search, steps.flat_values(), steps.fold_values()):
+        map(int, steps.sample_ahead), steps.candidate_search, steps.flat_values(),
+        steps.fold_values()):
       if search == "auto":  # as the target's backend resolves it, not this machine's
         search = data_config.AUTO_CANDIDATE_SEARCH.get(
             "cuda" if sharding else jax.default_backend(), "all")
@@ -84,17 +84,16 @@ def kernels_task(e, *, target: str, grids: Sequence[str], batch_size: int,
         continue
       ac = data_config.AugmentConfig(batch_size=batch_size, candidate_search=search)
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-      tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
-                               flat_params=flat, fold_biases=fold)
+      tc = dataclasses.replace(e.train, sample_ahead=ahead, flat_params=flat,
+                               fold_biases=fold)
       sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
       run = trainer.make_train_steps(mc, tc, sample_fn, k)
       state = hlo.specs(jax.eval_shape(lambda mc=mc, tc=tc: trainer.init_state(mc, tc)),
                         sharding)
       counts = hlo.count(run.lower(state, split).compile().as_text())
       row("train_steps", counts, counts.total() / k, "step", grid=grid, steps_per_call=k,
-          conv_impl=impl, compute_dtype=cd, sample_ahead=ahead, merge_pullbacks=merge,
-          flat_params=flat, fold_biases=fold and flat, candidate_search=search,
-          batch_size=ac.batch_size)
+          conv_impl=impl, compute_dtype=cd, sample_ahead=ahead, flat_params=flat,
+          fold_biases=fold and flat, candidate_search=search, batch_size=ac.batch_size)
   params = hlo.specs(jax.eval_shape(lambda: emd.init(rng.stream(0, "init"), e.model)),
                      sharding)
   voxels = hlo.specs(jax.ShapeDtypeStruct(tuple(e.model.voxel_shape), jnp.float32),

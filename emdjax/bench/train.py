@@ -5,7 +5,7 @@ inside the jitted scan, for every combination of the step settings
 (``StepSettings``), beside the batch sampler's time alone and the paper-scale
 schedule's projected wall time. ``train_parts_task``: where a step's time goes, each
 module's forward and backward pass (float32 and bfloat16), the sampler, the gradient
-computation and whole steps per scan unroll.
+computation and whole steps.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ class StepSettings:
 
   Values as the launcher's list flags give them (strings), parsed where the rows are
   made. ``flat_params``: "0", "1" or "auto" (by the platform); ``fold_biases``: "0"
-  or "1"; ``merge_pullbacks``: "0" or "1"; ``seeds``: seeds trained side by side
+  or "1"; ``seeds``: seeds trained side by side
   (1: ``trainer``'s own step).
   """
 
@@ -45,7 +45,6 @@ class StepSettings:
   conv_impl: Sequence[str]
   compute_dtype: Sequence[str]
   sample_ahead: Sequence[str]
-  merge_pullbacks: Sequence[str]
   candidate_search: Sequence[str]
   flat_params: Sequence[str]
   fold_biases: Sequence[str]
@@ -107,15 +106,14 @@ def train_task(e, *, grids: Sequence[str], batch_size: int, seed: int, repeats: 
           lambda r, ac=ac: sample(jax.random.fold_in(key, r), split, vc, ac),
           max(repeats, 20))
       sample_ms[s] = 1e3 * float(np.median(times_s))
-    for k, impl, seeds, cd, ahead, merge, search, flat, fold in itertools.product(
+    for k, impl, seeds, cd, ahead, search, flat, fold in itertools.product(
         map(int, steps.steps_per_call), steps.conv_impl, map(int, steps.seeds),
-        steps.compute_dtype, map(int, steps.sample_ahead),
-        [bool(int(m)) for m in steps.merge_pullbacks], steps.candidate_search,
+        steps.compute_dtype, map(int, steps.sample_ahead), steps.candidate_search,
         steps.flat_values(), steps.fold_values()):
       ac = augment_configs[search]
       mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-      tc = dataclasses.replace(e.train, sample_ahead=ahead, merge_pullbacks=merge,
-                               flat_params=flat, fold_biases=fold)
+      tc = dataclasses.replace(e.train, sample_ahead=ahead, flat_params=flat,
+                               fold_biases=fold)
       flat = trainer.resolve_flat_params(tc)  # the row says what ran
       if steps.repeats_a_row(flat, fold):
         continue
@@ -147,8 +145,7 @@ def train_task(e, *, grids: Sequence[str], batch_size: int, seed: int, repeats: 
       per_step = float(np.median(times)) / k
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
              "steps_per_call": k, "conv_impl": impl, "compute_dtype": cd, "seeds": seeds,
-             "sample_ahead": ahead, "merge_pullbacks": merge,
-             "flat_params": flat, "fold_biases": fold and flat,
+             "sample_ahead": ahead, "flat_params": flat, "fold_biases": fold and flat,
              "candidate_search": search, "first_call_s": first,
              "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": PAPER_STEPS * per_step / 60,
@@ -162,8 +159,8 @@ def train_task(e, *, grids: Sequence[str], batch_size: int, seed: int, repeats: 
 def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
                      calls: int, steps: StepSettings) -> list[dict]:
   """Where a training step's time goes: each module's forward + backward (f32 and
-  bf16), the sampler, the whole gradient computation, and whole steps per unroll; per
-  conv_impl and compute_dtype.
+  bf16), the sampler, the whole gradient computation, and whole steps; per conv_impl
+  and compute_dtype.
 
   Args:
     e: the experiment (model and training configuration).
@@ -196,10 +193,10 @@ def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
   vg = lambda f: jax.grad(lambda *a: jnp.sum(f(*a)), argnums=(0, 1))
   names = losses.loss_names(e.train)
   # Whole steps first (they decide the training settings), then the parts.
-  for impl, cd, unroll, ahead in itertools.product(
-      steps.conv_impl, steps.compute_dtype, (1, 4), [int(a) for a in steps.sample_ahead]):
+  for impl, cd, ahead in itertools.product(
+      steps.conv_impl, steps.compute_dtype, [int(a) for a in steps.sample_ahead]):
     mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-    tc = dataclasses.replace(e.train, scan_unroll=unroll, sample_ahead=ahead)
+    tc = dataclasses.replace(e.train, sample_ahead=ahead)
     run = trainer.make_train_steps(mc, tc, lambda d, kk: augment.sample_batch(kk, d, vc, ac),
                                    200)
     state = [trainer.init_state(mc, tc)]
@@ -210,8 +207,7 @@ def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
 
     first, times = common.timed(call, reps)
     add("train step (sampling + grads + update)", 1e3 * float(np.median(times)) / 200,
-        scan_unroll=unroll, sample_ahead=ahead, conv_impl=impl, compute_dtype=cd,
-        first_call_s=first)
+        sample_ahead=ahead, conv_impl=impl, compute_dtype=cd, first_call_s=first)
   for impl, cd in itertools.product(steps.conv_impl, steps.compute_dtype):
     mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
     enc = lambda p, s, mc=mc: jax.vmap(emd.encode, (None, 0, None))(p, s, mc)

@@ -6,6 +6,7 @@ from typing import Any
 
 from emdjax import configs
 from emdjax.train import checkpoint
+from emdjax.train import config as train_config
 
 
 def _tuples(d: dict[str, Any]) -> dict[str, Any]:
@@ -13,12 +14,14 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def experiment_from_dict(d: dict[str, Any]) -> configs.Experiment:
-  """The ``Experiment`` recorded in a checkpoint's metadata (``dataclasses.asdict``)."""
+  """The ``Experiment`` recorded in a checkpoint's metadata (``dataclasses.asdict``);
+  the train section's speed-only fields (``emdjax.train.config.SPEED_ONLY_STORED_FIELDS``)
+  are dropped."""
   try:
     return configs.Experiment(
         name=d["name"], description=d["description"],
         model=configs.ModelConfig(**_tuples(d["model"])),
-        train=configs.TrainConfig(**_tuples(d["train"])),
+        train=configs.TrainConfig(**_tuples(train_config.train_config_dict(d["train"]))),
         voxel=configs.VoxelConfig(**_tuples(d["voxel"])),
         plan=configs.PlanConfig(**_tuples(d["plan"])))
   except (KeyError, TypeError) as e:

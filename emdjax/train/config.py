@@ -9,6 +9,18 @@ from emdjax import _validate as v
 
 AUTO_FLAT_PARAMS = {"cpu": False}  # TrainConfig.flat_params "auto" per jax backend; else True
 
+# Train fields a stored configuration (checkpoint metadata, a shipped model's
+# meta.json) may name that TrainConfig lacks: speed-only (float rounding at most);
+# the step merges M's two pullbacks and scans with unroll 1 (BUILD_NOTES.md,
+# "Speed switches"). Dropped on read, whatever their value (train_config_dict).
+SPEED_ONLY_STORED_FIELDS = ("merge_pullbacks", "scan_unroll")
+
+
+def train_config_dict(stored: dict) -> dict:
+  """A stored train configuration's dict without ``SPEED_ONLY_STORED_FIELDS``: the
+  keyword arguments of ``TrainConfig``."""
+  return {k: x for k, x in stored.items() if k not in SPEED_ONLY_STORED_FIELDS}
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -28,16 +40,10 @@ class TrainConfig:
   # lax.scan with the batch sampling inside) and validation examples per chunk.
   steps_per_call: int = 100
   eval_batch_size: int = 64
-  scan_unroll: int = 1  # lax.scan unroll of the steps of one call
   # Batches of this many steps are sampled by one vmapped sampler call before those
   # steps run (0: each step samples its own inside the scan). Same keys, so the same
   # batches; costs this many batches of device memory.
   sample_ahead: int = 0
-  # loss_c's pullback through M runs in one vmapped pass with loss_s's (each GEMM of
-  # M's backward once, on two cotangents; False: two passes).
-  # Same gradients up to float rounding (so a resume with the other value is not
-  # bit-identical).
-  merge_pullbacks: bool = True
   # The steps of one call carry the parameters as one flat vector (unflattened into
   # the parameter tree for each step's forward pass, updated as one vector): the
   # same numbers (bit for bit for the Manhattan rules on the CPU; C7's SGD may round
@@ -66,7 +72,7 @@ class TrainConfig:
     v.positive(self, "learning_rate")
     v.in_range(self, "lr_decay", 1e-6, 1.0)
     for f in ("num_steps", "eval_every", "patience", "log_every", "checkpoint_every",
-              "steps_per_call", "eval_batch_size", "scan_unroll"):
+              "steps_per_call", "eval_batch_size"):
       v.integer_at_least(self, f, 1)
     v.integer_at_least(self, "seed", 0)
     v.integer_at_least(self, "sample_ahead", 0)

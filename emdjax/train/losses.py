@@ -113,14 +113,15 @@ def example_metrics(params, s_before, action, s_after, config: ModelConfig
   return out
 
 
-def loss_grads(params, batch: Any, config: ModelConfig, names: Sequence[str],
-               merge_pullbacks: bool = True
+def loss_grads(params, batch: Any, config: ModelConfig, names: Sequence[str]
                ) -> tuple[dict[str, jax.Array], tuple[Any, ...]]:
   """Batch-mean losses and one gradient tree per loss, from a single forward pass.
 
   Each module's forward is linearized once (``jax.vjp``); every loss then pulls its
   own cotangent back only through the modules of ``LOSS_MODULES`` (the others get
-  zero trees, which the masked merge never reads).
+  zero trees, which the masked merge never reads). With loss_c, loss_s's and loss_c's
+  cotangents are pulled back through M in one vmapped pass (each of M's backward
+  GEMMs runs once, on both; a training step on a GPU is bound by kernel launches).
 
   Args:
     params: model parameters.
@@ -128,10 +129,6 @@ def loss_grads(params, batch: Any, config: ModelConfig, names: Sequence[str],
       ``s_after`` [B, X, Y, Z] (e.g. ``emdjax.data.augment.Batch``).
     config: the model configuration.
     names: losses, a subsequence of ("s", "c", "r") starting with "s".
-    merge_pullbacks: pull loss_s's and loss_c's cotangents back through M in one
-      vmapped pass (each of M's backward GEMMs runs once, on both; a training step on
-      a GPU is bound by kernel launches) instead of two passes. Same gradients up to
-      float rounding.
 
   Returns:
     ``({"loss_s": .., "loss_c" or "loss_r": ..}, (g_s, g_c or g_r, ...))``, losses
@@ -179,7 +176,6 @@ def loss_grads(params, batch: Any, config: ModelConfig, names: Sequence[str],
   if "c" in names:
     losses["loss_c"] = mse(c_hat, c_after)
     ct_c = 2.0 * (c_hat - c_after) / c_hat.size
-  if "c" in names and merge_pullbacks:
     # Both of M's pullbacks in one vmapped pass (every GEMM of M's backward runs once,
     # on two cotangents, instead of twice: launch-bound on a GPU). loss_c's pullback
     # into c_before is computed and dropped (loss_c never updates E).
@@ -188,8 +184,6 @@ def loss_grads(params, batch: Any, config: ModelConfig, names: Sequence[str],
     ct_c_before = ct_both[0]
   else:
     g_man, ct_c_before = vjp_man(ct_c_hat)
-    if "c" in names:
-      g_man_c, _ = vjp_man(ct_c)
   (g_enc,) = vjp_enc(ct_c_before, jnp.zeros_like(c_before))
   grads = [{"encoder": g_enc, "manipulator": g_man, "decoder": g_dec}]
   for name in names[1:]:

@@ -33,7 +33,7 @@ from emdjax.model import emd
 from emdjax.model.config import ModelConfig
 from emdjax.optim import manhattan
 from emdjax.train import losses as losses_lib
-from emdjax.train.config import AUTO_FLAT_PARAMS, TrainConfig
+from emdjax.train.config import AUTO_FLAT_PARAMS, TrainConfig, train_config_dict
 
 if TYPE_CHECKING:
   from emdjax.configs import Experiment
@@ -41,14 +41,13 @@ if TYPE_CHECKING:
 # TrainConfig fields that do not change the numbers of a run: a run may resume with
 # other values (e.g. a larger num_steps to train on).
 RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_call",
-                    "scan_unroll", "sample_ahead")
+                    "sample_ahead")
 # Model and train fields that change speed, not the function (a resume with another
-# value is not bit-identical, as one on another platform is not). merge_pullbacks:
-# a checkpoint whose config lacks the field was made with False. flat_params: the
+# value is not bit-identical, as one on another platform is not). flat_params: the
 # same bits for the Manhattan rules on the CPU, last-bit rounding for C7's SGD.
 # fold_biases: M's biases summed inside its GEMMs (float rounding only).
 RESUMABLE_MODEL_FIELDS = ("conv_impl",)
-RESUMABLE_ROUNDING_FIELDS = ("merge_pullbacks", "flat_params", "fold_biases")
+RESUMABLE_ROUNDING_FIELDS = ("flat_params", "fold_biases")
 
 
 class TrainState(NamedTuple):
@@ -178,8 +177,7 @@ def _step_fn(model_config: ModelConfig, train_config: TrainConfig,
 
   def step(state: TrainState, batch: Any) -> tuple[TrainState, dict[str, jax.Array]]:
     params = state.params if flat is None else flat.to_step(state.params)
-    losses, grads = losses_lib.loss_grads(params, batch, model_config, names,
-                                          train_config.merge_pullbacks)
+    losses, grads = losses_lib.loss_grads(params, batch, model_config, names)
     updates, opt_state = tx.update(grads, state.opt_state, params)
     if flat is None:
       new = optax.apply_updates(params, updates)
@@ -239,18 +237,17 @@ def steps_body(sample_fn: Callable, num_steps: int, train_config: TrainConfig,
   key: a constant (``make_train_steps``) or traced (one per seed, ``multi``).
   """
   ahead = min(train_config.sample_ahead, num_steps)
-  unroll = lambda length: min(train_config.scan_unroll, length)
 
   def sampling_inside(state: TrainState, data: Any, step: Callable):
     def body(state, _):
       return step(state, sample_fn(data, rng.step_key(k_augment, state.step)))
-    return jax.lax.scan(body, state, None, length=num_steps, unroll=unroll(num_steps))
+    return jax.lax.scan(body, state, None, length=num_steps)
 
   def sampled_ahead(state: TrainState, data: Any, step: Callable, length: int):
     keys = jax.vmap(rng.step_key, in_axes=(None, 0))(
         k_augment, state.step + jnp.arange(length, dtype=state.step.dtype))
     batches = jax.vmap(sample_fn, in_axes=(None, 0))(data, keys)
-    return jax.lax.scan(step, state, batches, unroll=unroll(length))
+    return jax.lax.scan(step, state, batches)
 
   def in_blocks(state: TrainState, data: Any, step: Callable):
     blocks, rest = divmod(num_steps, ahead)
@@ -325,8 +322,9 @@ def config_dict(experiment: "Experiment") -> dict[str, Any]:
 def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: str) -> None:
   """Raises ValueError listing configuration differences that change the numbers.
 
-  A field the stored configuration lacks (added to the code after the checkpoint was
-  written) counts as its default value, which is what the checkpoint was made with.
+  A field the stored configuration lacks counts as its default value. The stored train
+  section's speed-only fields that ``TrainConfig`` lacks
+  (``emdjax.train.config.SPEED_ONLY_STORED_FIELDS``) are dropped.
   """
   from emdjax.data.config import VoxelConfig  # pylint: disable=g-import-not-at-top
   defaults = {name: json.loads(json.dumps(dataclasses.asdict(cls())))
@@ -335,6 +333,8 @@ def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: st
   diffs = []
   for section in ("model", "train", "voxel"):
     a, b = stored.get(section, {}), current[section]
+    if section == "train":
+      a, b = train_config_dict(a), train_config_dict(b)
     a = {**defaults[section], **a} if a else a
     for key in sorted(set(a) | set(b)):
       if (section == "train" and key in RESUMABLE_FIELDS + RESUMABLE_ROUNDING_FIELDS or
