@@ -107,6 +107,20 @@ def test_velocity_damping_sets_the_vertex_joints():
     SimConfig(velocity_damping=-1.0)
 
 
+def test_cone_sets_the_model_option_and_absent_means_pyramidal():
+  import dataclasses
+  import mujoco
+  from emdjax.sim import cloth
+  assert cloth.build_model(SimConfig(grid=5)).opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+  model = cloth.build_model(SimConfig(grid=5, cone="elliptic"))
+  assert model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+  d = dataclasses.asdict(SimConfig(cone="elliptic"))
+  del d["cone"]
+  assert SimConfig.from_dict(d).cone == "pyramidal"
+  with pytest.raises(ValueError, match="cone"):
+    SimConfig(cone="round")
+
+
 def test_a_record_without_velocity_damping_means_none():
   import dataclasses
   d = dataclasses.asdict(SimConfig(velocity_damping=2.0))

@@ -36,9 +36,9 @@ def build_mjcf(config: SimConfig) -> str:
   selfcollide = "auto" if c.selfcollide else "none"
   return f"""<mujoco model="emdjax_cloth">
   <compiler autolimits="true"/>
-  <option timestep="{c.timestep!r}" solver="{c.solver}" integrator="{c.integrator}"
+  <option timestep="{c.timestep!r}" solver="{c.solver}" integrator="{c.integrator}" cone="{c.cone}"
           iterations="{c.solver_iterations}" ls_iterations="{c.ls_iterations}"
-          tolerance="{c.tolerance!r}" cone="pyramidal" gravity="0 0 -9.81">
+          tolerance="{c.tolerance!r}" gravity="0 0 -9.81">
     <!-- A diverged world must stay diverged for the checks to see it. -->
     <flag autoreset="disable"/>
   </option>

@@ -8,9 +8,9 @@ from emdjax import _validate as v
 
 
 # SimConfig fields that a recorded config (a dataset's meta.json) may not name, and the
-# value such a record stands for: the cloth before the field existed had no velocity
-# damping, whatever today's default is.
-_ABSENT_MEANS = {"velocity_damping": 0.0}
+# value such a record stands for: a record without the field describes a cloth with no
+# velocity damping and pyramidal friction cones, whatever the defaults are.
+_ABSENT_MEANS = {"velocity_damping": 0.0, "cone": "pyramidal"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +48,10 @@ class SimConfig:
   velocity_damping: float = 0.0
   radius: float = 0.005  # collision radius of the flex, metres
   friction: float = 1.0
+  # MuJoCo's friction cone: "pyramidal" (MuJoCo's default) or "elliptic". With pyramidal
+  # cones a large friction softens the contact: at friction 3 and 5 the dropped corner
+  # sinks 8 mm and 4 cm into the table (BUILD_NOTES.md, "Repeatability").
+  cone: str = "pyramidal"
   solver_iterations: int = 20
   ls_iterations: int = 10
   tolerance: float = 1e-8  # solver tolerance (MuJoCo default)
@@ -73,6 +77,7 @@ class SimConfig:
                    "margin")
     v.positive(self, "tolerance", "contact_timeconst")
     v.one_of(self, "solver", ("CG", "Newton"))
+    v.one_of(self, "cone", ("pyramidal", "elliptic"))
     v.one_of(self, "integrator", ("discrete", "Euler", "RK4"))
     v.one_of(self, "elastic2d", ("none", "bend", "stretch", "both"))
     v.one_of(self, "edge_equality", (True, False))
