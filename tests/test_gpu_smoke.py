@@ -72,9 +72,19 @@ def test_train_step_on_the_gpu(gpu):
   shape = TINY_MODEL.voxel_shape
   s_before = jnp.zeros((16, *shape)).at[:, :3, :3, 0].set(1.0)
   batch = jax.device_put(Batch(s_before, jnp.zeros((16, 6)), jnp.roll(s_before, 1, axis=1)), gpu)
-  new, losses = trainer.make_train_step(TINY_MODEL, tc)(state, batch)
+  host_state, host_batch = jax.tree.map(np.asarray, (state, batch))  # the step donates state
+  step = trainer.make_train_step(TINY_MODEL, tc)
+  new, losses = step(state, batch)
   assert int(new.step) == 1 and _on(new.params, gpu)
-  assert all(np.isfinite(float(v)) and float(v) > 0 for v in losses.values())
+  # The same step on the CPU gives the same losses (loss_c of this untrained tiny model
+  # on this batch is exactly 0 on both, so only loss_s must be positive).
+  cpu = jax.devices("cpu")[0]
+  _, cpu_losses = step(jax.device_put(host_state, cpu), jax.device_put(host_batch, cpu))
+  assert sorted(losses) == sorted(cpu_losses) and float(losses["loss_s"]) > 0
+  for k in losses:
+    assert np.isfinite(float(losses[k])), k
+    # (rtol: the GPU may run float32 convolutions in TF32.)
+    np.testing.assert_allclose(float(losses[k]), float(cpu_losses[k]), rtol=2e-2, atol=1e-7)
   moved = [np.abs(np.asarray(a) - b).max() for a, b in zip(jax.tree.leaves(new.params),
                                                             jax.tree.leaves(before))]
   assert max(moved) == pytest.approx(1e-3, rel=1e-3)  # the Manhattan step: +-lr per leaf
