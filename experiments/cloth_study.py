@@ -66,7 +66,7 @@ def _checks():
 _HEADER = ["setting", "tasks", "spread binary", "spread max", "spread RMS (cm)",
            "rerun floor binary", "first step vs flat", "half fold columns", "top layer",
            "+settle columns", "+settle top", "fall (s)", "landing vs first (cm)",
-           "world-steps/s"]
+           "lowest z (mm)", "world-steps/s"]
 
 
 def _row(name: str, r: dict, ref_corner: np.ndarray) -> list:
@@ -78,7 +78,7 @@ def _row(name: str, r: dict, ref_corner: np.ndarray) -> list:
           s["first_step_change"], f["half_fold"]["columns"], f["half_fold"]["top_layer"],
           f["half_fold_settled"]["columns"], f["half_fold_settled"]["top_layer"],
           f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref_corner)), 2),
-          round(s["world_steps_per_s"], 1)]
+          round(1000 * cloth_study.lowest(r), 1), round(s["world_steps_per_s"], 1)]
 
 
 def _admissibility_note(results: dict, reference: str) -> str:
@@ -159,13 +159,17 @@ def main(argv):
            f"Half fold: both -x corners moved one cloth side in +x; flat cloth: "
            f"{flat['columns']} columns, top layer {flat['top_layer']}; +settle: "
            f"{_EXTRA.value:g} s more. Drop: corner 0 lifted to the lift height and let go.",
+           "Lowest z: the lowest vertex centre of all outcomes; the table is z = 0 and "
+           f"a vertex's collision sphere has radius {configs_[0].radius:g} m, so below 0 "
+           "the cloth is inside the table.",
            "world-steps/s: the spread's simulations on this machine (shared cores make it "
            "a rough number).",
            *([f"Screen: every setting first on {_SCREEN.value} tasks; the first setting "
               f"and the {_FINALISTS.value} admissible ones of smallest spread measured again "
               f"on {_TASKS.value} (the rows with {_TASKS.value} tasks); the choice is among "
               "those."] if _SCREEN.value else []),
-           f"Chosen by `cloth_study.choose` (folds flat, falls like the first setting, at most "
+           f"Chosen by `cloth_study.choose` (folds flat, falls like the first setting, stays "
+           f"on the table, at most "
            f"{cloth_study.MAX_COST}x its cost per manipulation; of those the smallest spread): "
            f"**{chosen}**."]
   paths = tables.write(_OUT.value, _STEM.value, "Cloth settings: repeatability and behaviour",

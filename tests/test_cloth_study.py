@@ -16,20 +16,32 @@ from emdjax.sim.config import SimConfig
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def _result(spread, fold_cols=290, top=5, fall=0.144, corner=(-0.7, -0.7, 0.005), wall=10.0):
-  return {"spread": {"binary": {"mean": spread}, "wall_s": wall, "tasks": 10},
+def _result(spread, fold_cols=290, top=5, fall=0.144, corner=(-0.7, -0.7, 0.005), wall=10.0,
+            lowest=0.003):
+  return {"spread": {"binary": {"mean": spread}, "wall_s": wall, "tasks": 10,
+                     "lowest_m": 0.004},
           "folds": {"flat": {"columns": 576, "top_layer": 1},
-                    "half_fold_settled": {"columns": fold_cols, "top_layer": top},
-                    "drop": {"fall_s": fall, "corner_m": list(corner)}}}
+                    "half_fold": {"columns": fold_cols, "top_layer": top, "lowest_m": 0.004},
+                    "half_fold_settled": {"columns": fold_cols, "top_layer": top,
+                                          "lowest_m": lowest},
+                    "drop": {"fall_s": fall, "corner_m": list(corner), "lowest_m": 0.004}}}
 
 
 def test_choose_takes_the_most_repeatable_admissible_setting():
   results = {"ref": _result(0.02), "calm": _result(0.001), "calmer_but_hump": _result(
       0.0005, fold_cols=400), "honey": _result(0.0004, fall=0.3), "slow": _result(
-          0.0003, wall=20.0), "lands_elsewhere": _result(0.0002, corner=(-0.6, -0.7, 0.005))}
+          0.0003, wall=20.0), "lands_elsewhere": _result(0.0002, corner=(-0.6, -0.7, 0.005)),
+      "in_the_table": _result(0.0001, lowest=-0.001)}
   assert cloth_study.choose(results, "ref") == "calm"
   ok = cloth_study.admissible(results["calmer_but_hump"], results["ref"])
-  assert ok == {"folds_flat": False, "falls": True, "cost": True}
+  assert ok == {"folds_flat": False, "falls": True, "on_table": True, "cost": True}
+  assert cloth_study.admissible(results["in_the_table"], results["ref"]) == {
+      "folds_flat": True, "falls": True, "on_table": False, "cost": True}
+  assert cloth_study.lowest(results["in_the_table"]) == -0.001
+  unmeasured = copy.deepcopy(results["ref"])
+  del unmeasured["folds"]["drop"]["lowest_m"]
+  with pytest.raises(ValueError, match="no lowest_m"):
+    cloth_study.lowest(unmeasured)
   assert not cloth_study.admissible(results["honey"], results["ref"])["falls"]
   assert not cloth_study.admissible(results["slow"], results["ref"])["cost"]
   assert not cloth_study.admissible(results["lands_elsewhere"], results["ref"])["falls"]
@@ -81,6 +93,7 @@ def test_spread_grows_with_the_perturbation():
   assert large["vertex_rms_m"] > small["vertex_rms_m"]
   assert large["vertex_rms_m"] > 1e-4
   assert small["world_steps"] > 0 and small["world_steps_per_s"] > 0
+  assert 0.0 < small["lowest_m"] < config.radius  # resting on the table
   with pytest.raises(ValueError, match="eps"):
     cloth_study.perturbation_spread(sim, 3, eps=0.0)
   with pytest.raises(ValueError, match="num"):
@@ -95,6 +108,8 @@ def test_fold_checks_half_fold_halves_the_tiny_cloth():
   assert out["drop"]["fall_s"] is not None and 0.05 < out["drop"]["fall_s"] < 0.5
   # The dropped corner lands near where it was lifted (it was not moved).
   assert np.linalg.norm(np.subtract(out["drop"]["corner_m"][:2], [-0.7, -0.7])) < 0.05
+  for key in ("half_fold", "half_fold_settled", "drop"):  # on the table, not in it
+    assert 0.0 < out[key]["lowest_m"] < 0.05, out
 
 
 def test_velocity_damping_sets_the_vertex_joints():

@@ -18,6 +18,13 @@ A forward model can be no better than its simulator is repeatable. For one
   height and let go, scored by where it lands and how long its fall takes. Damping
   that turns the cloth to honey shows in both.
 
+Every measurement also records ``lowest_m``, the lowest vertex centre of its outcomes:
+the table is the plane ``z = 0`` and a vertex's collision sphere has radius
+``SimConfig.radius``, so a centre below the plane is cloth inside the table. With
+MuJoCo's pyramidal friction cones a large friction softens the normal contact that
+far (friction 2: -1.2 cm, friction 3: -5 cm), and a cloth held in the table is calm
+for the wrong reason.
+
 World-steps per second of each measurement come with it, so the cost of a setting
 is read off the same run.
 """
@@ -100,7 +107,8 @@ def perturbation_spread(simulator: backends.Simulator, num: int, seed: int = 0,
     ``vertex_rms_m`` (mean RMS vertex distance), ``first_step_change`` (mean binary
     error of the first step's outcome against the flat cloth: the manipulations still
     move the cloth), ``end_speed`` (median of the fastest vertex after settling, m/s),
-    ``diverged``, ``world_steps``, ``wall_s``, ``world_steps_per_s``.
+    ``lowest_m`` (the lowest vertex z of all outcomes), ``diverged``, ``world_steps``,
+    ``wall_s``, ``world_steps_per_s``.
   """
   if not (isinstance(num, int) and num >= 1):
     raise ValueError(f"num must be an integer >= 1, got {num!r}")
@@ -129,6 +137,7 @@ def perturbation_spread(simulator: backends.Simulator, num: int, seed: int = 0,
           "vertex_rms_m": float(rms.mean()),
           "first_step_change": float(_binary_errors(s1, flat, vc).mean()),
           "end_speed": float(np.median(r2.max_speed)),
+          "lowest_m": float(min(r.vertices[..., 2].min() for r in (r1, r2, r3))),
           "diverged": int(sum(r.diverged.sum() for r in (r1, r2, r3))),
           "world_steps": steps, "wall_s": wall, "world_steps_per_s": steps / max(wall, 1e-9)}
 
@@ -164,11 +173,12 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
   """The half fold and the corner drop of the module docstring (C MuJoCo).
 
   Returns:
-    ``half_fold``: ``columns``, ``top_layer``, ``end_speed`` after the normal settle;
-    ``half_fold_settled``: the same after ``extra_settle_s`` more seconds; ``flat``:
-    the flat cloth's columns and top layer; ``drop``: ``fall_s`` (from release until
-    the corner is within 1 cm of the rest height, None if it never is) and
-    ``corner_m`` (where the corner comes to rest, world frame).
+    ``half_fold``: ``columns``, ``top_layer``, ``end_speed``, ``lowest_m`` (lowest vertex
+    z) after the normal settle; ``half_fold_settled``: the same after
+    ``extra_settle_s`` more seconds; ``flat``: the flat cloth's columns and top layer;
+    ``drop``: ``fall_s`` (from release until the corner is within 1 cm of the rest
+    height, None if it never is), ``corner_m`` (where the corner comes to rest, world
+    frame) and ``lowest_m``.
   """
   vc = fidelity.voxel_config_for(config)
   flat = cloth.flat_vertices(config)[None]
@@ -180,14 +190,16 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
                    dataclasses.replace(config, settle_frames=config.settle_frames + extra))):
     r = backends.make_simulator(c, "cpu").simulate(flat, action)
     cols, top = coverage(r.vertices[0], vc)
-    out[name] = {"columns": cols, "top_layer": top, "end_speed": float(r.max_speed[0])}
+    out[name] = {"columns": cols, "top_layer": top, "end_speed": float(r.max_speed[0]),
+                 "lowest_m": float(r.vertices[0, :, 2].min())}
   h = config.size / 2
   sim = backends.make_simulator(config, "cpu")
   result, rec = sim.trajectory(flat, np.array([[-h, -h, -h, -h, 0.0, 0.0]]), every=1)
   z = rec.frames[int(rec.move_steps[0]):, 0, 0, 2]
   landed = np.nonzero(z < config.rest_height + 0.01)[0]
   out["drop"] = {"fall_s": float(landed[0] * config.timestep) if landed.size else None,
-                 "corner_m": [float(x) for x in result.vertices[0, 0]]}
+                 "corner_m": [float(x) for x in result.vertices[0, 0]],
+                 "lowest_m": float(result.vertices[0, :, 2].min())}
   return out
 
 
@@ -206,13 +218,25 @@ def study(config: SimConfig, tasks: int, sequences: int, seed: int = 0,
 
 
 # The rule that picks a setting from a study (``choose``): the cloth must fold about
-# as flat as the first (reference) setting and fall about as fast, at no more than
-# ``MAX_COST`` times its physics cost per manipulation; of those, the most repeatable.
+# as flat as the first (reference) setting, fall about as fast and stay on the table,
+# at no more than ``MAX_COST`` times its physics cost per manipulation; of those, the
+# most repeatable.
 MAX_FOLD_COLUMNS = 1.10  # half fold after extra settling, vs half the flat cloth's columns
 MAX_EXTRA_TOP_LAYERS = 1  # half fold's top layer, vs the reference's
 MAX_FALL = 1.25  # corner drop's fall time, vs the reference's
 MAX_LANDING_M = 0.03  # corner drop's landing point, from the reference's
 MAX_COST = 1.3  # wall seconds per simulated manipulation, vs the reference's
+MIN_LOWEST_M = 0.0  # lowest vertex centre of every outcome: above the table plane
+
+
+def lowest(result: dict) -> float:
+  """The lowest vertex z of all outcomes of a ``study`` result (metres)."""
+  f = result["folds"]
+  parts = [result["spread"].get("lowest_m")] + [
+      f[k].get("lowest_m") for k in ("half_fold", "half_fold_settled", "drop")]
+  if any(p is None for p in parts):
+    raise ValueError("the study result records no lowest_m (the on-table check needs it)")
+  return float(min(parts))
 
 
 def cost_per_manipulation(result: dict) -> float:
@@ -233,6 +257,7 @@ def admissible(result: dict, reference: dict) -> dict[str, bool]:
                      ref["half_fold_settled"]["top_layer"] + MAX_EXTRA_TOP_LAYERS),
       "falls": (fall is not None and ref_fall is not None and fall <= MAX_FALL * ref_fall
                 and landing <= MAX_LANDING_M),
+      "on_table": lowest(result) >= MIN_LOWEST_M,
       "cost": cost_per_manipulation(result) <= MAX_COST * cost_per_manipulation(reference),
   }
 
