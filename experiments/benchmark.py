@@ -72,7 +72,8 @@ _CONFIG = flags.DEFINE_string("config", "C4", "train/plan: paper configuration")
 _WORKDIR = flags.DEFINE_string("workdir", None, "plan: trained run to plan with (default: "
                                "random init)")
 _BATCH = flags.DEFINE_integer("batch_size", 16, "train: batch size")
-_STEPS_PER_CALL = flags.DEFINE_list("steps_per_call", ["100"], "train: steps per jitted call")
+_STEPS_PER_CALL = flags.DEFINE_list("steps_per_call", ["100"], "train: steps per jitted call "
+                                    "(PerfConfig.steps_per_call)")
 _PLAN_LENGTHS = flags.DEFINE_list("plan_lengths", ["1", "2", "3"], "plan: plan lengths")
 _PLAN_BATCH = flags.DEFINE_list("plan_batch", ["64", "256"], "plan: tasks per plan_batch call")
 _MODE = flags.DEFINE_enum("mode", None, ["latent", "voxel"], "plan: planner mode "
@@ -84,30 +85,28 @@ _PLAN_BUDGETS = flags.DEFINE_list("plan_budgets", [], "plan: search budgets "
 _PARTS_K = flags.DEFINE_integer("parts_calls", 50, "train_parts: chained calls per timing")
 _PATIENCE = flags.DEFINE_integer("plan_patience", None, "plan: stagnation patience (default: "
                                  "the configuration's; = max iterations times a full search)")
-_CHECK_EVERY = flags.DEFINE_list("plan_check_every", [], "plan: PlanConfig.check_every "
+_CHECK_EVERY = flags.DEFINE_list("plan_check_every", [], "plan: PerfConfig.check_every "
                                   "values to time (iterations per while-loop trip, i.e. "
-                                  "per device->host stop test; default: the config's)")
+                                  "per device->host stop test; default: perf.resolve's)")
 _GRAD_MODE = flags.DEFINE_list("grad_mode", ["reverse", "forward"], "plan: action-gradient "
-                                "modes to time (PlanConfig.grad_mode)")
+                                "modes to time (PerfConfig.grad_mode)")
 _SEEDS = flags.DEFINE_list("seeds", ["1"], "train: seeds trained side by side on the "
                             "first device (emdjax.train.multi; 1 = trainer.train's step)")
-_CONV_IMPL = flags.DEFINE_list("conv_impl", ["xla", "gemm"], "train/train_parts: "
-                                "ModelConfig.conv_impl values to time")
-_SAMPLE_AHEAD = flags.DEFINE_list("sample_ahead", ["0"], "train/train_parts: TrainConfig."
+_SAMPLE_AHEAD = flags.DEFINE_list("sample_ahead", ["0"], "train/train_parts: PerfConfig."
                                    "sample_ahead values of the whole-step rows (0: each "
                                    "step samples its own batch)")
-_FLAT_PARAMS = flags.DEFINE_list("flat_params", ["auto"], "train/kernels: TrainConfig."
+_FLAT_PARAMS = flags.DEFINE_list("flat_params", ["auto"], "train/kernels: PerfConfig."
                                  "flat_params values of the rows (1: the steps carry the "
                                  "parameters as one flat vector; 0: as the tree; auto: "
                                  "by the platform, the target's for kernels)")
-_FOLD_BIASES = flags.DEFINE_list("fold_biases", ["1"], "train/kernels: TrainConfig."
+_FOLD_BIASES = flags.DEFINE_list("fold_biases", ["1"], "train/kernels: PerfConfig."
                                   "fold_biases values of the rows (1, the default: M's "
                                   "biases are rows of its stacked kernels; acts only "
                                   "with flat_params)")
-_CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: AugmentConfig."
+_CANDIDATE_SEARCH = flags.DEFINE_list("candidate_search", ["auto"], "train: PerfConfig."
                                       "candidate_search values of the rows (how the "
                                       "failure rows' off-cloth points are found: loop, "
-                                      "all, auto)")
+                                      "all, auto: perf.resolve's)")
 _COMPUTE_DTYPE = flags.DEFINE_list("compute_dtype", ["float32"], "train/train_parts/plan: "
                                    "ModelConfig.compute_dtype values to time")
 _FEATURES = flags.DEFINE_list("features", None, "train/train_parts/plan/kernels: encoder "
@@ -143,7 +142,7 @@ def _step_settings():
   """The training-step flags (train, train_parts, kernels)."""
   from emdjax.bench import train  # pylint: disable=g-import-not-at-top
   return train.StepSettings(
-      steps_per_call=_STEPS_PER_CALL.value, conv_impl=_CONV_IMPL.value,
+      steps_per_call=_STEPS_PER_CALL.value,
       compute_dtype=_COMPUTE_DTYPE.value, sample_ahead=_SAMPLE_AHEAD.value,
       candidate_search=_CANDIDATE_SEARCH.value, flat_params=_FLAT_PARAMS.value,
       fold_biases=_FOLD_BIASES.value, seeds=_SEEDS.value)

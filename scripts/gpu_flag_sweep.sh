@@ -19,20 +19,20 @@ DEST=${DEST:-}
 FLAG_SETS=${FLAG_SETS:-"default"}
 # The C4 step with its untested levers for issue 5's 15 minutes: the failure rows'
 # off-cloth points found without a data-dependent while loop
-# (AugmentConfig.candidate_search "all", the GPU default; XLA:GPU reads a while loop's
+# (PerfConfig.candidate_search "all", the GPU default; XLA:GPU reads a while loop's
 # condition on the host every iteration), and the batches of a whole call drawn in one
-# vmap before its steps (TrainConfig.sample_ahead; the sampler was 0.30 of 1.71 ms on
+# vmap before its steps (PerfConfig.sample_ahead; the sampler was 0.30 of 1.71 ms on
 # an H200). Rows per sample_ahead: flat parameters with M's biases folded, flat
 # without, the tree.
 # bfloat16 (1.11x on an H200): TRAIN_TASK="... --compute_dtype=float32,bfloat16". The
-# parameters carried as one flat vector (TrainConfig.flat_params; 192.6 launches per
+# parameters carried as one flat vector (PerfConfig.flat_params; 192.6 launches per
 # step by the deviceless H100 count against the tree's 261) against the tree
 # (--flat_params=0); candidate_search "loop" is left out (add it with
 # --candidate_search=all,loop). M's biases folded into its stacked kernels
-# (TrainConfig.fold_biases, the default; 183.7 launches) against kept apart (192.6);
+# (PerfConfig.fold_biases, the default; 183.7 launches) against kept apart (192.6);
 # it acts only with flat_params, so the tree rows are not repeated. Six compiles:
 # TRAIN_RUN_S (default 5 PER_RUN_S; rows print as they finish).
-TRAIN_TASK=${TRAIN_TASK:-"--task=train --conv_impl=gemm --steps_per_call=200 --repeats=2 --compute_dtype=float32 --sample_ahead=0,200 --candidate_search=all --flat_params=1,0 --fold_biases=1,0"}
+TRAIN_TASK=${TRAIN_TASK:-"--task=train --steps_per_call=200 --repeats=2 --compute_dtype=float32 --sample_ahead=0,200 --candidate_search=all --flat_params=1,0 --fold_biases=1,0"}
 TRAIN_RUN_S=${TRAIN_RUN_S:-$((5 * PER_RUN_S))}
 # The paper's search budget and the shorter ones that fit issue 6's 20 ms for a 3-step
 # plan by an H100 fit (3.7 ms + 0.42 ms per iteration at 10 instances, ~0.50 at 40):
@@ -52,7 +52,7 @@ PLAN_RUN_S=${PLAN_RUN_S:-$((6 * PER_RUN_S))}
 # training step and per planner iteration, to set against the deviceless H100 counts
 # of BUILD_NOTES.md (compiled without the device's autotuning). Runs once,
 # with XLA's default flags, after the timed tasks; KERNELS_TASK="" skips it.
-KERNELS_TASK=${KERNELS_TASK-"--task=kernels --target=local --grid=21 --steps_per_call=200 --conv_impl=gemm --compute_dtype=float32 --sample_ahead=0,200 --flat_params=1,0 --plan_lengths=3 --grad_mode=reverse,forward --plan_check_every=1"}
+KERNELS_TASK=${KERNELS_TASK-"--task=kernels --target=local --grid=21 --steps_per_call=200 --compute_dtype=float32 --sample_ahead=0,200 --flat_params=1,0 --plan_lengths=3 --grad_mode=reverse,forward --plan_check_every=1"}
 KERNELS_RUN_S=${KERNELS_RUN_S:-$((2 * PER_RUN_S))}
 out=${DEST:+$DEST/flag_sweep.jsonl}
 IFS='|' read -r -a sets <<< "$FLAG_SETS"

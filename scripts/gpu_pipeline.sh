@@ -123,7 +123,7 @@ else
 fi
 
 # A benchmark run beside this pipeline may leave its fastest training-step settings in
-# $WORK/train_choice (e.g. "--conv_impl=gemm --sample_ahead=200"); they change speed only.
+# $WORK/train_choice (e.g. "--sample_ahead=200"); they change speed only.
 choice=$(cat "$WORK/train_choice" 2>/dev/null)
 [ -n "$choice" ] && log "training settings from the benchmark: $choice"
 budget=$(( $(left) - EVAL_RESERVE_S ))

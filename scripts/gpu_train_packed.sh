@@ -60,7 +60,7 @@ XLA_FLAGS="${TRAIN_XLA_FLAGS:-${XLA_FLAGS:-}}" \
   python3 experiments/train.py --config="$CONFIG" --data="$DATA" --workdir="$run" \
   --time_limit_s="$TRAIN_S" --eval_every="${EVAL_EVERY:-10000}" \
   --checkpoint_every="${CKPT_EVERY:-10000}" --log_every="${LOG_EVERY:-2000}" \
-  --conv_impl=gemm --progress=false ${TRAIN_FLAGS:-} > "$R/train.log" 2>&1
+  --progress=false ${TRAIN_FLAGS:-} > "$R/train.log" 2>&1
 rc=$?
 say "train rc=$rc $(tail -n 2 "$R/train.log" | tr '\n' ' ' | cut -c1-400)"
 cp "$run/metrics.jsonl" "$run/curves.png" "$R/" 2>/dev/null

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from emdjax import perf
 from emdjax.data import augment
 from emdjax.data import config
 from emdjax.data import dataset
@@ -167,14 +168,15 @@ def test_failure_action_is_off_the_cloth():
 def test_off_cloth_point_is_the_first_candidate_off_the_cloth(search):
   # NumPy reference of the documented rule, on the same candidates, for both searches.
   split = _fake_split(1)
-  ac = config.AugmentConfig(num_candidates=8, candidate_search=search)
+  ac = config.AugmentConfig(num_candidates=8)
+  pc = perf.resolve(candidate_search=search)
   vertices = np.asarray(split.vertices[0, 0])
   points = np.asarray(voxel.mesh_points(vertices, VC.subdivide))
   for seed in range(6):
     key = jax.random.key(seed)
     candidates = np.asarray(jax.random.uniform(key, (8, 2), minval=-1.0, maxval=1.0))
     on = np.asarray(voxel.occupied_xy(points, candidates, ac.off_cloth_radius, period=2.0))
-    got = np.asarray(augment.off_cloth_point(key, vertices, VC, ac))
+    got = np.asarray(augment.off_cloth_point(key, vertices, VC, ac, perf=pc))
     if not on.all():
       np.testing.assert_array_equal(got, candidates[np.argmin(on)])
   # All candidates on the cloth: the farthest one is taken.
@@ -182,7 +184,7 @@ def test_off_cloth_point_is_the_first_candidate_off_the_cloth(search):
   # point within 0.03 m of the sampled mesh.
   big = np.asarray(_fake_split(1, grid=9)[0][0, 0]) * np.array([2.0, 2.0, 1.0], np.float32)
   vc8 = config.VoxelConfig(subdivide=8)
-  ac1 = config.AugmentConfig(num_candidates=4, candidate_search=search)
+  ac1 = config.AugmentConfig(num_candidates=4)
   key = jax.random.key(0)
   candidates = np.asarray(jax.random.uniform(key, (4, 2), minval=-1.0, maxval=1.0))
   pts = np.asarray(voxel.mesh_points(big, vc8.subdivide))[:, :2]
@@ -190,7 +192,7 @@ def test_off_cloth_point_is_the_first_candidate_off_the_cloth(search):
   d = d - 2 * np.round(d / 2)
   dist = (d ** 2).sum(-1).min(1)
   assert np.all(dist <= ac1.off_cloth_radius ** 2)
-  np.testing.assert_array_equal(augment.off_cloth_point(key, big, vc8, ac1),
+  np.testing.assert_array_equal(augment.off_cloth_point(key, big, vc8, ac1, perf=pc),
                                 candidates[np.argmax(dist)])
 
 
@@ -199,13 +201,14 @@ def test_candidate_searches_give_the_same_batches():
   # failure rows (the whole batch) exercise the pick on many states and keys.
   split = _fake_split(6)
   batches = []
+  ac = config.AugmentConfig(batch_size=8, failures_per_batch=8)
+  f = jax.jit(augment.sample_batch, static_argnums=(2, 3), static_argnames="perf")
   for search in ("loop", "all"):
-    ac = config.AugmentConfig(batch_size=8, failures_per_batch=8, candidate_search=search)
-    f = jax.jit(augment.sample_batch, static_argnums=(2, 3))
-    batches.append([f(jax.random.key(s), split, VC, ac) for s in range(5)])
+    pc = perf.resolve(candidate_search=search)
+    batches.append([f(jax.random.key(s), split, VC, ac, perf=pc) for s in range(5)])
   jax.tree.map(np.testing.assert_array_equal, *batches)
-  with pytest.raises(ValueError, match="candidate_search"):
-    config.AugmentConfig(candidate_search="some")
+  with pytest.raises(ValueError, match="PerfConfig.candidate_search"):
+    perf.resolve(candidate_search="some")
 
 
 # ---------------------------------------------------------------------------- sampler

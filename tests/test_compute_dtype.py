@@ -72,10 +72,9 @@ def test_parameters_and_their_dtype_do_not_depend_on_it():
   emd.check_params(params, _bf16(TINY))
 
 
-@pytest.mark.parametrize("impl,upsample", [("gemm", "transpose"), ("xla", "transpose"),
-                                           ("gemm", "resize"), ("xla", "resize")])
-def test_which_ops_run_in_which_dtype(impl, upsample):
-  cfg = dataclasses.replace(TINY, conv_impl=impl, upsample=upsample)
+@pytest.mark.parametrize("upsample", ["transpose", "resize"])
+def test_which_ops_run_in_which_dtype(upsample):
+  cfg = dataclasses.replace(TINY, upsample=upsample)
   # float32: no bfloat16 value anywhere (cast_inputs adds no op; bitwise equality with
   # the code before compute_dtype existed was checked once, outside the test suite).
   eqns = list(_eqns(_grad_jaxpr(cfg)))
@@ -92,9 +91,8 @@ def test_which_ops_run_in_which_dtype(impl, upsample):
   assert all(v.aval.dtype == jnp.float32 for v in jaxpr.jaxpr.outvars)
 
 
-@pytest.mark.parametrize("impl", ["gemm", "xla"])
-def test_bf16_forward_is_close_to_float32_and_not_equal(impl):
-  cfg = dataclasses.replace(LOUD, conv_impl=impl)
+def test_bf16_forward_is_close_to_float32_and_not_equal():
+  cfg = LOUD
   params = emd.init(jax.random.key(0), cfg)
   b = _batch()
   out = {}
@@ -104,7 +102,7 @@ def test_bf16_forward_is_close_to_float32_and_not_equal(impl):
   f32, bf16 = out["float32"], out["bfloat16"]
   assert bf16.dtype == jnp.float32
   assert float(jnp.sqrt(jnp.mean(f32 ** 2))) > 0.05  # outputs far from zero
-  # Measured (CPU, both impls, seeds 0-2): mse(f32, bf16) 4e-7 to 7.5e-6, loss_s
+  # Measured (CPU, seeds 0-2): mse(f32, bf16) 4e-7 to 7.5e-6, loss_s
   # differs by 1.4e-5 to 3.1e-5 (of 0.31).
   assert 0 < float(losses.mse(f32, bf16)) < 1e-4
   loss = lambda p: float(losses.mse(p, b.s_after))
@@ -113,9 +111,8 @@ def test_bf16_forward_is_close_to_float32_and_not_equal(impl):
 
 @pytest.mark.slow
 def test_bf16_gradient_signs_agree():
-  # The Manhattan update reads sign(grad) only. Paper init; the GEMM convolutions ("auto"
-  # on CPUs and GPUs; the xla path's dtypes are checked above, each compile costs ~7 s).
-  cfg = dataclasses.replace(TINY, conv_impl="gemm")
+  # The Manhattan update reads sign(grad) only. Paper init.
+  cfg = TINY
   params = emd.init(jax.random.key(0), cfg)
   grads = {c.compute_dtype: jax.jit(lambda p, c=c: losses.loss_grads(
       p, _batch(), c, ("s", "c"))[1])(params) for c in (cfg, _bf16(cfg))}
@@ -125,7 +122,7 @@ def test_bf16_gradient_signs_agree():
     s32 = np.concatenate([np.sign(x).ravel() for x in jax.tree.leaves(g32)])
     s16 = np.concatenate([np.sign(x).ravel() for x in jax.tree.leaves(g16)])
     used = s32 != 0
-    # Measured (seeds 0-2, both impls): 0.9963-0.9997 (loss_s), 0.9985-1 (loss_c); with
+    # Measured (seeds 0-2): 0.9963-0.9997 (loss_s), 0.9985-1 (loss_c); with
     # LOUD's weights 0.978-0.9997.
     assert used.sum() > 500 and np.mean(s32[used] == s16[used]) > 0.97
 

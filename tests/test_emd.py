@@ -13,6 +13,8 @@ from emdjax import configs
 from emdjax.model import emd
 from emdjax.model.config import ModelConfig
 
+import lax_oracle
+
 TINY = ModelConfig(features=(4, 4, 4, 4, 4, 8), voxel_shape=(8, 8, 4), m_layers=4)
 
 
@@ -167,9 +169,8 @@ def test_rollout_and_predict_equal_explicit_loop():
                                 emd.decode(params, want[0], TINY))
 
 
-@pytest.mark.parametrize("impl,op", [("xla", "conv_general_dilated"), ("gemm", "dot_general")])
-def test_vmap_equals_loop_and_is_one_batched_convolution(impl, op):
-  cfg = dataclasses.replace(TINY, conv_impl=impl)
+def test_vmap_equals_loop_and_is_one_batched_convolution():
+  cfg, op = TINY, "dot_general"
   params = _params(TINY)
   voxels = (jax.random.uniform(jax.random.key(1), (5,) + TINY.voxel_shape) < 0.2).astype(
       jnp.float32)
@@ -184,13 +185,15 @@ def test_vmap_equals_loop_and_is_one_batched_convolution(impl, op):
   assert not any(e.primitive.name in ("while", "scan") for e in jaxpr.eqns)
 
 
-def test_conv_impls_give_the_same_model():
+def test_gemm_convolutions_give_the_model_of_xla_convolutions():
   params = _params(TINY)
   voxels = (jax.random.uniform(jax.random.key(2), TINY.voxel_shape) < 0.3).astype(jnp.float32)
   actions = jax.random.uniform(jax.random.key(3), (2, 6), minval=-1, maxval=1)
-  out = {impl: emd.predict(params, voxels, actions, dataclasses.replace(TINY, conv_impl=impl))
-         for impl in ("xla", "gemm")}
-  np.testing.assert_allclose(out["gemm"], out["xla"], atol=1e-5)
+  gemm = emd.predict(params, voxels, actions, TINY)
+  with lax_oracle.layers_by_lax():
+    xla = emd.predict(params, voxels, actions, TINY)
+  assert not np.array_equal(gemm, xla)  # the oracle ran
+  np.testing.assert_allclose(gemm, xla, atol=1e-5)
 
 
 def test_jit_compiles_once():

@@ -174,32 +174,33 @@ def test_cloth_video_writes_every_frame_and_refuses_bad_input(tmp_path):
 
 def test_train_choice_picks_the_fastest_whole_step(tmp_path):
   log = tmp_path / "parts.log"
+  step = "train step (sampling + grads + update)"
   rows = [{"task": "train_parts", "part": "sample_batch", "ms": 0.1},
-          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 9.0,
-           "conv_impl": "xla"},
-          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 4.0,
-           "conv_impl": "gemm"},
+          {"task": "train_parts", "part": step, "ms": 9.0, "sample_ahead": 0},
+          {"task": "train_parts", "part": step, "ms": 4.0, "sample_ahead": 200},
           # faster, but bfloat16 changes the numbers: never chosen
-          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 2.0,
-           "conv_impl": "gemm", "compute_dtype": "bfloat16"},
-          # faster, but a scan unroll the training step does not run: skipped
-          {"task": "train_parts", "part": "train step (sampling + grads + update)", "ms": 1.0,
-           "conv_impl": "xla", "scan_unroll": 4},
-          {"task": "train_parts", "part": "encoder fwd", "ms": 0.01, "conv_impl": "xla"}]
+          {"task": "train_parts", "part": step, "ms": 2.0, "sample_ahead": 0,
+           "compute_dtype": "bfloat16"},
+          # faster, but a scan unroll or convolution the training step does not run:
+          # skipped (rows of older benchmarks name them)
+          {"task": "train_parts", "part": step, "ms": 1.0, "scan_unroll": 4},
+          {"task": "train_parts", "part": step, "ms": 1.0, "conv_impl": "xla"},
+          {"task": "train_parts", "part": "encoder fwd", "ms": 0.01}]
   log.write_text("W1212 a warning line\n" + "\n".join(map(json.dumps, rows)) + "\n| table |\n")
   script = os.path.join(ROOT, "scripts", "train_choice.py")
   run = lambda p: subprocess.run([sys.executable, script, str(p)], capture_output=True,
                                  text=True, check=True).stdout.strip()
-  assert run(log) == "--conv_impl=gemm"
+  assert run(log) == "--sample_ahead=200"
   out = tmp_path / "parts.json"
-  out.write_text(json.dumps({"task": "train_parts", "rows": rows[:5]}))
-  assert run(out) == "--conv_impl=gemm"
+  out.write_text(json.dumps({"task": "train_parts", "rows": rows}))
+  assert run(out) == "--sample_ahead=200"
   (tmp_path / "none.log").write_text("no rows yet\n")
   assert run(tmp_path / "none.log") == ""
-  ahead = rows + [{"task": "train_parts", "part": "train step (sampling + grads + update)",
-                   "ms": 3.0, "conv_impl": "gemm", "sample_ahead": 100}]
-  (tmp_path / "ahead.json").write_text(json.dumps({"rows": ahead}))
-  assert run(tmp_path / "ahead.json") == "--conv_impl=gemm --sample_ahead=100"
+  # The fastest step samples inside each step (the default): no flag.
+  inside = rows + [{"task": "train_parts", "part": step, "ms": 3.0, "sample_ahead": 0,
+                    "conv_impl": "gemm"}]
+  (tmp_path / "inside.json").write_text(json.dumps({"rows": inside}))
+  assert run(tmp_path / "inside.json") == ""
 
 
 @pytest.mark.slow
@@ -270,7 +271,7 @@ def test_benchmark_plan_task_writes_its_rows(tmp_path):
 def test_benchmark_train_task_times_each_sample_ahead(tmp_path):
   out = tmp_path / "train.json"
   _run("benchmark.py", "--task=train", "--grid=5", "--steps_per_call=2", "--repeats=1",
-       "--conv_impl=gemm", "--sample_ahead=0,2", "--candidate_search=all", *TINY_MODEL,
+       "--sample_ahead=0,2", "--candidate_search=all", *TINY_MODEL,
        f"--out={out}")
   rows = json.load(open(out))["rows"]
   assert [(r["task"], r["sample_ahead"], r["steps_per_call"]) for r in rows] == [
@@ -287,7 +288,7 @@ def test_benchmark_train_task_times_each_sample_ahead(tmp_path):
 def test_benchmark_kernels_task_counts_launches_per_step_and_iteration(tmp_path):
   out = tmp_path / "kernels.json"
   _run("benchmark.py", "--task=kernels", "--target=local", "--grid=5", "--steps_per_call=2",
-       "--conv_impl=gemm", "--sample_ahead=0", "--flat_params=1,0", "--fold_biases=1,0",
+       "--sample_ahead=0", "--flat_params=1,0", "--fold_biases=1,0",
        "--plan_lengths=1", "--grad_mode=reverse", "--plan_check_every=1,3", "--prepare=1,0",
        *TINY_MODEL, f"--out={out}")
   rows = json.load(open(out))["rows"]

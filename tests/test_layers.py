@@ -7,6 +7,8 @@ import pytest
 
 from emdjax.model import layers
 
+import lax_oracle
+
 
 def test_periodic_pad_matches_numpy_wrap_in_xy_and_zeros_in_z():
   x = np.random.default_rng(0).normal(size=(5, 6, 3, 2)).astype(np.float32)
@@ -149,11 +151,10 @@ def test_encoder_shapes_are_the_papers():
       (32, 32, 16), (16, 16, 16), (8, 8, 8), (4, 4, 4), (2, 2, 2), (1, 1, 1), (1, 1, 1)]
 
 
-def _same_params_other_impl(module, impl, x):
-  """(params, y) of ``module`` and y of the same module with ``impl``, in float64."""
+def _float64(module, x):
+  """(params, x) of ``module`` in float64."""
   params = jax.tree.map(lambda t: t.astype(jnp.float64), module.init(jax.random.key(0), x))
-  x = jnp.asarray(x, jnp.float64)
-  return module.apply(params, x), module.clone(impl=impl).apply(params, x)
+  return params, jnp.asarray(x, jnp.float64)
 
 
 @pytest.mark.parametrize("shape,strides", [((8, 8, 4), (2, 2, 1)), ((4, 6, 4), (2, 2, 2)),
@@ -161,7 +162,10 @@ def _same_params_other_impl(module, impl, x):
 def test_gemm_conv_equals_xla_conv(shape, strides):
   x = np.random.default_rng(6).normal(size=(2,) + shape + (3,)).astype(np.float32)
   with jax.enable_x64(True):
-    want, got = _same_params_other_impl(layers.PeriodicConv(4, strides, impl="xla"), "gemm", x)
+    conv = layers.PeriodicConv(4, strides)
+    params, x = _float64(conv, x)
+    p = params["params"]
+    got, want = conv.apply(params, x), lax_oracle.conv(x, p["kernel"], strides) + p["bias"]
     assert got.shape == want.shape == (2,) + layers.conv_output_shape(shape, strides) + (4,)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
@@ -173,22 +177,31 @@ def test_gemm_conv_equals_xla_conv(shape, strides):
 def test_gemm_upconv_equals_xla_upconv(mode, in_shape, out_shape):
   x = np.random.default_rng(7).normal(size=(2,) + in_shape + (2,)).astype(np.float32)
   with jax.enable_x64(True):
-    up = layers.PeriodicUpConv(3, out_shape, mode, impl="xla")
-    want, got = _same_params_other_impl(up, "gemm", x)
+    up = layers.PeriodicUpConv(3, out_shape, mode)
+    params, x = _float64(up, x)
+    p = params["params"]
+    got, want = up.apply(params, x), lax_oracle.up_conv(x, p["kernel"], out_shape, mode) + p["bias"]
     assert got.shape == want.shape == (2,) + out_shape + (3,)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
 def test_gemm_conv_gradients_equal_xla():
   x = np.random.default_rng(8).normal(size=(1, 4, 4, 2, 2)).astype(np.float32)
-  grads = {}
-  for impl in ("xla", "gemm"):
-    conv = layers.PeriodicConv(3, (2, 2, 2), impl=impl)
-    up = layers.PeriodicUpConv(2, (4, 4, 2), "transpose", impl=impl)
-    p = {"c": conv.init(jax.random.key(1), x),
-         "u": up.init(jax.random.key(2), np.zeros((1, 2, 2, 1, 3), np.float32))}
-    loss = lambda p, x, conv=conv, up=up: jnp.sum(jnp.sin(up.apply(p["u"], conv.apply(p["c"], x))))
-    grads[impl] = jax.grad(loss, argnums=(0, 1))(p, x)
+  conv = layers.PeriodicConv(3, (2, 2, 2))
+  up = layers.PeriodicUpConv(2, (4, 4, 2), "transpose")
+  p = {"c": conv.init(jax.random.key(1), x),
+       "u": up.init(jax.random.key(2), np.zeros((1, 2, 2, 1, 3), np.float32))}
+
+  def gemm(p, x):
+    return up.apply(p["u"], conv.apply(p["c"], x))
+
+  def lax(p, x):
+    c, u = p["c"]["params"], p["u"]["params"]
+    h = lax_oracle.conv(x, c["kernel"], (2, 2, 2)) + c["bias"]
+    return lax_oracle.up_conv(h, u["kernel"], (4, 4, 2), "transpose") + u["bias"]
+
+  grads = {name: jax.grad(lambda p, x, f=f: jnp.sum(jnp.sin(f(p, x))), argnums=(0, 1))(p, x)
+           for name, f in (("xla", lax), ("gemm", gemm))}
   for a, b in zip(jax.tree.leaves(grads["xla"]), jax.tree.leaves(grads["gemm"])):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
@@ -216,12 +229,3 @@ def test_phase_weight_equals_table_einsum_with_both_derivatives(factors):
   np.testing.assert_array_equal(jax.jvp(lambda k: layers.phase_weight(k, factors), (kernel,),
                                         (tangent,))[1],
                                 _phase_weight_einsum(tangent, factors))
-
-
-def test_conv_impl_auto_and_bad_names():
-  assert layers.resolve_impl("xla") == "xla" and layers.resolve_impl("gemm") == "gemm"
-  assert layers.resolve_impl("auto") == layers.AUTO_IMPL.get(jax.default_backend(), "xla")
-  with pytest.raises(ValueError, match="convolution impl"):
-    layers.resolve_impl("cudnn")
-  with pytest.raises(ValueError, match="convolution impl"):
-    layers.PeriodicConv(2, impl="fast").init(jax.random.key(0), np.zeros((1, 2, 2, 2, 1)))

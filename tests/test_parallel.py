@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import toys
 
-from emdjax import configs, parallel
+from emdjax import configs, parallel, perf
 from emdjax.plan import planner
 from emdjax.plan import sharded as plan_sharded
 from emdjax.plan.config import PlanConfig
@@ -244,8 +244,8 @@ def sample(sheet, key, batch=8):
 VAL = sample(SHEET, jax.random.key(123), 24)
 e = configs.experiment("C4")
 # lr 0.3 and patience 1: the learning rate halves within the run (plateau logic).
-base = dict(num_steps=10, eval_every=5, log_every=5, checkpoint_every=5, steps_per_call=5,
-            learning_rate=0.3, patience=1)
+base = dict(num_steps=10, eval_every=5, log_every=5, checkpoint_every=5, learning_rate=0.3,
+            patience=1)
 e = dataclasses.replace(e, model=TINY, train=dataclasses.replace(e.train, **base))
 seeds = [0, 1, 2]
 root = tempfile.mkdtemp()
@@ -346,19 +346,22 @@ def test_train_seeds_time_limit_and_divergence_as_one_run(tmp_path):
   e = configs.experiment("C4")
   e = dataclasses.replace(e, model=tiny, train=dataclasses.replace(
       e.train, num_steps=20, eval_every=20, log_every=10, checkpoint_every=20,
-      steps_per_call=10, learning_rate=1e-3, sample_ahead=3))
+      learning_rate=1e-3))
+  ahead = perf.resolve(sample_ahead=3)
   dirs = [str(tmp_path / "s0"), str(tmp_path / "s1")]
   one = jax.devices()[:1]
   out = multi.train_seeds(e, [0, 1], sample, sheet, val, dirs, devices=one, progress=False,
-                          time_limit_s=0.0)
+                          time_limit_s=0.0, perf=ahead)
   assert [(o["step"], o["stopped_early"]) for o in out] == [(10, True), (10, True)]
   assert all(checkpoint.load_params(d, "best")[1]["best_step"] == 10 for d in dirs)
-  out = multi.train_seeds(e, [0, 1], sample, sheet, val, dirs, devices=one, progress=False)
+  out = multi.train_seeds(e, [0, 1], sample, sheet, val, dirs, devices=one, progress=False,
+                          perf=ahead)
   assert [(o["step"], o["stopped_early"]) for o in out] == [(20, False), (20, False)]
   alone = dataclasses.replace(e, train=dataclasses.replace(e.train, seed=1))
   trainer.train(alone, sample, sheet, val, str(tmp_path / "alone"), progress=False,
-                time_limit_s=0.0)
-  trainer.train(alone, sample, sheet, val, str(tmp_path / "alone"), progress=False)
+                time_limit_s=0.0, perf=ahead)
+  trainer.train(alone, sample, sheet, val, str(tmp_path / "alone"), progress=False,
+                perf=ahead)
   for kind in ("best", "last"):
     pa, ma = checkpoint.load_params(str(tmp_path / "alone"), kind)
     pb, mb = checkpoint.load_params(dirs[1], kind)
@@ -369,7 +372,7 @@ def test_train_seeds_time_limit_and_divergence_as_one_run(tmp_path):
   with pytest.raises(trainer.TrainingDiverged,
                      match=r"step 21 \(seed 0\).*step 21 \(seed 1\)"):
     multi.train_seeds(longer, [0, 1], sample, sheet * np.nan, val, dirs, devices=one,
-                      progress=False)
+                      progress=False, perf=ahead)
   assert all(checkpoint.steps(d, "last") == [10, 20] for d in dirs)
 
 
@@ -383,13 +386,14 @@ def test_multi_seed_steps_with_flat_params_equal_the_tree():
   sheet, sample = _tiny_sheet_sampler(tiny)
   mesh = parallel.make_mesh(jax.devices()[:1])
   out = {}
+  tc = dataclasses.replace(e.train, learning_rate=1e-3)
   for flat in (False, True):
-    tc = dataclasses.replace(e.train, learning_rate=1e-3, flat_params=flat, fold_biases=False)
     one = trainer.init_state(tiny, tc)
     states, keys = parallel.shard_leading(
         (jax.tree.map(lambda x: jax.numpy.stack([x, x]), one),
          jax.numpy.stack([jax.random.key(0), jax.random.key(1)])), mesh)
-    run = multi.make_multi_train_steps(tiny, tc, sample, 3, mesh)
+    run = multi.make_multi_train_steps(tiny, tc, sample, 3, mesh,
+                                       perf=perf.resolve(flat_params=flat, fold_biases=False))
     out[flat] = run(states, keys, jax.device_put(sheet, parallel.replicated(mesh)))
   (s0, l0), (s1, l1) = out[False], out[True]
   assert l1["loss_s"].shape == (2, 3) and not np.array_equal(l1["loss_s"][0], l1["loss_s"][1])

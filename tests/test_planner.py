@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import toys
 
+from emdjax import perf
 from emdjax.bench import flops
 from emdjax.model.config import ModelConfig
 from emdjax.plan import planner
@@ -208,8 +209,8 @@ def test_check_every_does_not_change_results(model):
   start, goal = _task(1, _true_actions(1, 2))
   cfg = PlanConfig(max_iterations=30, patience=5, num_instances=3)
   one = planner.plan(model, PARAMS, start, goal, 2, jax.random.key(1), cfg)
-  four = planner.plan(model, PARAMS, start, goal, 2, jax.random.key(1),
-                      dataclasses.replace(cfg, check_every=4))
+  four = planner.plan(model, PARAMS, start, goal, 2, jax.random.key(1), cfg,
+                      perf=perf.resolve(check_every=4))
   assert int(one.iterations) == int(four.iterations)
   np.testing.assert_array_equal(one.losses, four.losses)
   np.testing.assert_array_equal(one.instance_plans, four.instance_plans)
@@ -310,11 +311,11 @@ def test_plan_flops_formula():
   assert v.per_iteration == 2 * 4 * 18 + 2 * 10
   with pytest.raises(ValueError, match="decoder_flops"):
     flops.plan_flops([(4, 3)], 1, PlanConfig(mode="voxel"))
-  fwd = flops.plan_flops(ModelConfig(), 3, dataclasses.replace(CFG, grad_mode="forward"))
+  forward = perf.resolve(grad_mode="forward")
+  fwd = flops.plan_flops(ModelConfig(), 3, CFG, perf=forward)
   assert fwd.per_iteration == 10 * 19 * 3 * 2 * s and fwd.setup == f.setup
-  vf = flops.plan_flops([(4, 3), (3, 2)], 2,
-                        PlanConfig(mode="voxel", num_instances=1, grad_mode="forward"),
-                        decoder_flops=10)
+  vf = flops.plan_flops([(4, 3), (3, 2)], 2, PlanConfig(mode="voxel", num_instances=1),
+                        decoder_flops=10, perf=forward)
   assert vf.per_iteration == 13 * (2 * 2 * 18 + 10)
 
 
@@ -342,22 +343,22 @@ def test_forward_grad_mode_gives_the_same_plans(mode):
   start, goal = _task(4, true)
   cfg = PlanConfig(max_iterations=40, patience=40, num_instances=3, mode=mode)
   rev = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(4), cfg)
-  fwd = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(4),
-                     dataclasses.replace(cfg, grad_mode="forward"))
+  fwd = planner.plan(MODEL, PARAMS, start, goal, 2, jax.random.key(4), cfg,
+                     perf=perf.resolve(grad_mode="forward"))
   assert int(fwd.iterations) == int(rev.iterations)
   np.testing.assert_allclose(fwd.losses, rev.losses, rtol=1e-4, atol=1e-9)
   np.testing.assert_allclose(fwd.instance_plans, rev.instance_plans, atol=1e-5)
-  with pytest.raises(ValueError, match="grad_mode"):
-    PlanConfig(grad_mode="backward")
+  with pytest.raises(ValueError, match="PerfConfig.grad_mode"):
+    perf.resolve(grad_mode="backward")
 
 
 def test_forward_grad_mode_in_plan_batch_and_plan_auto():
-  fwd = dataclasses.replace(FAST, grad_mode="forward")
+  fwd = perf.resolve(grad_mode="forward")
   tasks = [_task(s, _true_actions(s, 2)) for s in range(2)]
   starts, goals = np.stack([t[0] for t in tasks]), np.stack([t[1] for t in tasks])
   keys = jax.random.split(jax.random.key(0), 2)
   a = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST)
-  b = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, fwd)
+  b = planner.plan_batch(MODEL, PARAMS, starts, goals, 2, keys, FAST, perf=fwd)
   np.testing.assert_allclose(b.plan, a.plan, atol=1e-4)
   np.testing.assert_array_equal(b.iterations, a.iterations)
   # plan_auto: the loss reads the latent after a traced length; unused steps get a
@@ -365,8 +366,7 @@ def test_forward_grad_mode_in_plan_batch_and_plan_auto():
   start, goal = _task(6, _true_actions(6, 1))
   cfg = dataclasses.replace(CFG, length_penalty=1e-4)
   r = planner.plan_auto(MODEL, PARAMS, start, goal, 2, jax.random.key(6), cfg)
-  f = planner.plan_auto(MODEL, PARAMS, start, goal, 2, jax.random.key(6),
-                        dataclasses.replace(cfg, grad_mode="forward"))
+  f = planner.plan_auto(MODEL, PARAMS, start, goal, 2, jax.random.key(6), cfg, perf=fwd)
   assert int(f.length) == int(r.length) == 1
   np.testing.assert_allclose(f.plan[:1], r.plan[:1], atol=1e-4)
   np.testing.assert_allclose(f.length_losses, r.length_losses, rtol=1e-3, atol=1e-9)

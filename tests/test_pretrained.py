@@ -14,6 +14,7 @@ import pytest
 from emdjax import configs, pretrained
 from emdjax.data import config as data_config
 from emdjax.model.config import ModelConfig
+from emdjax.train import config as train_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # A cloth fine enough to fold onto itself, small enough to simulate in moments.
@@ -185,15 +186,20 @@ def test_shipped_models_fit_the_limits_and_their_hashes():
 
 
 def test_shipped_model_loads_with_its_stored_speed_only_fields():
-  # C4-small's meta.json names merge_pullbacks and scan_unroll, which TrainConfig lacks
-  # (speed-only: dropped on read).
+  # C4-small's meta.json names speed switches its config classes lack (conv_impl;
+  # merge_pullbacks, scan_unroll, steps_per_call, flat_params, ...; check_every,
+  # grad_mode): dropped on read, the other fields kept.
   meta = pretrained.load_meta("C4-small")
-  assert {"merge_pullbacks", "scan_unroll"} <= set(meta["experiment"]["train"])
   exp, params = pretrained.load("C4-small")
-  stored = dict(meta["experiment"]["train"])
-  del stored["merge_pullbacks"], stored["scan_unroll"]
-  assert exp.name == "C4-small" and dataclasses.asdict(exp.train) == stored
-  assert params["manipulator"]
+  assert exp.name == "C4-small" and params["manipulator"]
+  for section in ("model", "train", "plan"):
+    stored = dict(meta["experiment"][section])
+    speed = train_config.SPEED_ONLY_STORED_FIELDS[section]
+    assert set(speed) <= set(stored), section
+    for field in speed:
+      del stored[field]
+    got = json.loads(json.dumps(dataclasses.asdict(getattr(exp, section))))
+    assert got == stored, section
 
 
 def test_quickstart_names_a_missing_model(tmp_path):

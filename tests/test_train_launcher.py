@@ -27,7 +27,7 @@ def test_launcher_trains_and_resumes(flat_data, tmp_path):
   common = _tiny_run_flags(flat_data, tmp_path)
   first = _run(*common, "--num_steps=4")
   assert first.returncode == 0, first.stderr[-3000:]
-  # Resumed with the batches sampled ahead (a speed-only field: allowed).
+  # Resumed with the batches sampled ahead (a speed switch: allowed).
   second = _run(*common, "--num_steps=8", "--sample_ahead=2")
   assert second.returncode == 0, second.stderr[-3000:]
   assert "done: step=8" in second.stdout
@@ -35,8 +35,15 @@ def test_launcher_trains_and_resumes(flat_data, tmp_path):
   assert [r["step"] for r in records if "val_loss_s" in r] == [4, 8]
   params, meta = checkpoint.load_params(str(tmp_path / "run"))
   assert meta["config"]["model"]["features"] == [4, 4, 4, 4, 4, 8]
-  assert meta["config"]["train"]["sample_ahead"] == 2
+  assert "sample_ahead" not in meta["config"]["train"]  # a speed switch: not stored
   assert os.path.isfile(tmp_path / "run" / "curves.png")
+
+
+def test_launcher_refuses_a_bad_speed_switch(tmp_path):
+  out = _run("--config=C4", f"--data={tmp_path}", f"--workdir={tmp_path / 'run'}",
+             "--sample_ahead=-1")
+  assert out.returncode != 0
+  assert "PerfConfig.sample_ahead" in out.stderr
 
 
 def test_launcher_unknown_config(tmp_path):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from emdjax import configs
+from emdjax import perf
 from emdjax.eval import runs
 from emdjax.model import emd
 from emdjax.train import checkpoint, trainer
@@ -53,14 +54,14 @@ VAL = sheet_sample(SHEET, jax.random.key(123), 40)
 def _experiment(name="C4", **train):
   e = configs.experiment(name)
   base = dict(num_steps=20, eval_every=10, log_every=10, checkpoint_every=10,
-              steps_per_call=10, learning_rate=1e-3, patience=2)
+              learning_rate=1e-3, patience=2)
   return dataclasses.replace(e, model=TINY, train=dataclasses.replace(e.train, **{**base, **train}))
 
 
 @pytest.mark.slow
 def test_tiny_model_learns(tmp_path):
   e = _experiment(num_steps=200, eval_every=100, log_every=50, checkpoint_every=200,
-                  steps_per_call=50, learning_rate=3e-3)
+                  learning_rate=3e-3)
   val = moved_sheet_sample(SHEET, jax.random.key(5), 40)
   start = float(trainer.make_evaluate(TINY, 20)(trainer.init_state(TINY, e.train).params, val))
   summary = trainer.train(e, moved_sheet_sample, SHEET, val, str(tmp_path), progress=False)
@@ -83,8 +84,9 @@ def test_resume_equals_uninterrupted(tmp_path, name):
   half = _experiment(name, num_steps=10)
   trainer.train(half, sheet_sample, SHEET, VAL, str(tmp_path / "b"), progress=False)
   # Resumed with another grouping of steps into calls: the numbers must not change.
-  resumed = _experiment(name, num_steps=20, steps_per_call=5)
-  trainer.train(resumed, sheet_sample, SHEET, VAL, str(tmp_path / "b"), progress=False)
+  resumed = _experiment(name, num_steps=20)
+  trainer.train(resumed, sheet_sample, SHEET, VAL, str(tmp_path / "b"), progress=False,
+                perf=perf.resolve(steps_per_call=5))
   pa, ma = checkpoint.load_params(str(tmp_path / "a"), "last")
   pb, mb = checkpoint.load_params(str(tmp_path / "b"), "last")
   jax.tree.map(np.testing.assert_array_equal, pa, pb)
@@ -99,7 +101,7 @@ def test_plateau_halves_learning_rate(tmp_path):
   # A validation set the model cannot fit keeps val loss from improving... not
   # reliably; instead a huge learning rate makes every evaluation worse than the first.
   e = _experiment("C5", num_steps=40, eval_every=5, log_every=5, checkpoint_every=40,
-                  steps_per_call=5, learning_rate=0.3, patience=2)
+                  learning_rate=0.3, patience=2)
   trainer.train(e, sheet_sample, SHEET, VAL, str(tmp_path), progress=False)
   evals = [json.loads(l) for l in open(tmp_path / "metrics.jsonl")]
   evals = [r for r in evals if "val_loss_s" in r]
@@ -204,8 +206,8 @@ def test_sample_ahead_draws_the_same_batches_and_numbers():
   state0 = trainer.init_state(e.model, e.train)
   out = {}
   for ahead in (0, 3):
-    tc = dataclasses.replace(e.train, sample_ahead=ahead)
-    run = trainer.make_train_steps(e.model, tc, sheet_sample, 7)
+    run = trainer.make_train_steps(e.model, e.train, sheet_sample, 7,
+                                   perf=perf.resolve(sample_ahead=ahead))
     state = jax.tree.map(jnp.copy, state0)
     out[ahead] = run(state, SHEET)
   (s0, l0), (s3, l3) = out[0], out[3]
@@ -220,17 +222,17 @@ def test_sample_ahead_draws_the_same_batches_and_numbers():
     one = sheet_sample(SHEET, trainer.rng.step_key(
         trainer.rng.stream(e.train.seed, "augment"), t))
     jax.tree.map(lambda a, b, t=t: np.testing.assert_array_equal(a[t], b), ahead, one)
-  with pytest.raises(ValueError, match="sample_ahead"):
-    dataclasses.replace(e.train, sample_ahead=-1)
+  with pytest.raises(ValueError, match="PerfConfig.sample_ahead"):
+    perf.resolve(sample_ahead=-1)
 
 
 def _seven_steps(e, state0, *variants):
   """``(state, losses)`` after 7 steps of sheet batches from ``state0`` (copied), once
-  per variant (TrainConfig fields replaced)."""
+  per variant (``perf.resolve`` overrides)."""
   out = []
   for fields in variants:
-    run = trainer.make_train_steps(e.model, dataclasses.replace(e.train, **fields),
-                                   sheet_sample, 7)
+    run = trainer.make_train_steps(e.model, e.train, sheet_sample, 7,
+                                   perf=perf.resolve(**fields))
     out.append(run(jax.tree.map(jnp.copy, state0), SHEET))
   return out
 
@@ -243,10 +245,11 @@ def test_flat_params_give_the_same_numbers(name, ahead):
   # returned as the usual tree; bit for bit with the Manhattan rules (sign updates),
   # to the last bit with C7's SGD (p - lr g may round differently when fused). M's
   # biases kept apart (fold_biases False; folded: the next test).
-  e = _experiment(name, num_steps=7, sample_ahead=ahead)
+  e = _experiment(name, num_steps=7)
   state0 = trainer.init_state(e.model, e.train)
-  (s0, l0), (s1, l1) = _seven_steps(e, state0, dict(flat_params=False, fold_biases=False),
-                                    dict(flat_params=True, fold_biases=False))
+  (s0, l0), (s1, l1) = _seven_steps(
+      e, state0, dict(flat_params=False, fold_biases=False, sample_ahead=ahead),
+      dict(flat_params=True, fold_biases=False, sample_ahead=ahead))
   assert jax.tree.structure(s1) == jax.tree.structure(s0) and int(s1.step) == 7
   same = (np.testing.assert_array_equal if e.train.optimizer == "manhattan" else
           lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-9))
@@ -256,13 +259,12 @@ def test_flat_params_give_the_same_numbers(name, ahead):
                             state0.params["manipulator"]["state_1"]["kernel"])
   momentum = trainer.TrainState(state0.step, state0.params,
                                 (jax.tree.map(jnp.zeros_like, state0.params),))
-  run = trainer.make_train_steps(e.model, dataclasses.replace(e.train, flat_params=True),
-                                 sheet_sample, 7)
+  run = trainer.make_train_steps(e.model, e.train, sheet_sample, 7,
+                                 perf=perf.resolve(flat_params=True))
   with pytest.raises(ValueError, match="flat_params"):
     run(momentum, SHEET)
-  with pytest.raises(ValueError, match="flat_params"):
-    dataclasses.replace(e.train, flat_params="yes")
-  assert trainer.AUTO_FLAT_PARAMS["cpu"] is False and e.train.flat_params == "auto"
+  with pytest.raises(ValueError, match="PerfConfig.flat_params"):
+    perf.resolve(flat_params="yes")
 
 
 @pytest.mark.parametrize("every,fold", [(True, False), (False, False), (True, True),
@@ -374,32 +376,61 @@ def test_resume_check_reads_fields_missing_from_a_stored_config_as_defaults():
     trainer.check_resumable(stored, bf16, "wd")
 
 
-def test_resume_check_allows_the_rounding_only_fields():
-  # conv_impl, flat_params and fold_biases change speed and float rounding, not the
-  # function: a run may resume with the other value; a field that changes the numbers
-  # may not.
-  e = configs.experiment("C4")
-  stored = trainer.config_dict(e)
-  train = dataclasses.replace(e.train, flat_params=False, fold_biases=False)
-  other = dataclasses.replace(e, train=train,
-                              model=dataclasses.replace(e.model, conv_impl="xla"))
-  trainer.check_resumable(stored, trainer.config_dict(other), "wd")
-  lr = dataclasses.replace(e, train=dataclasses.replace(e.train, learning_rate=1e-4))
-  with pytest.raises(ValueError, match="train.learning_rate"):
-    trainer.check_resumable(stored, trainer.config_dict(lr), "wd")
+# Stored speed-only fields at two settings each (what older runs and the shipped
+# model's meta.json name): dropped on read, whatever their value.
+STORED_SPEED_FIELDS = [
+    dict(model=dict(conv_impl="xla"),
+         train=dict(merge_pullbacks=True, scan_unroll=1, steps_per_call=100,
+                    eval_batch_size=64, sample_ahead=0, flat_params="auto", fold_biases=True),
+         plan=dict(check_every=1, grad_mode="reverse")),
+    dict(model=dict(conv_impl="gemm"),
+         train=dict(merge_pullbacks=False, scan_unroll=4, steps_per_call=7,
+                    eval_batch_size=3, sample_ahead=200, flat_params=False,
+                    fold_biases=False),
+         plan=dict(check_every=10, grad_mode="forward")),
+]
 
 
-@pytest.mark.parametrize("merge,unroll", [(True, 1), (False, 4)])
-def test_stored_speed_only_fields_are_read(merge, unroll):
-  # A stored train section may name merge_pullbacks and scan_unroll (speed-only, not
-  # TrainConfig fields), at any value: dropped on read, for resuming and for loading.
+@pytest.mark.parametrize("old", STORED_SPEED_FIELDS)
+def test_stored_speed_only_fields_are_read(old):
+  # A stored section may name fields its config class lacks (speed switches): dropped
+  # on read, for resuming and for loading; a field that changes the numbers still
+  # refuses the resume.
   e = configs.experiment("C4")
   stored = trainer.config_dict(e)
-  stored["train"].update(merge_pullbacks=merge, scan_unroll=unroll)
-  assert set(train_config.SPEED_ONLY_STORED_FIELDS) <= set(stored["train"])
+  for section, fields in old.items():
+    stored[section].update(fields)
+  for section in ("model", "train", "plan"):
+    assert set(train_config.SPEED_ONLY_STORED_FIELDS[section]) <= set(stored[section])
   trainer.check_resumable(stored, trainer.config_dict(e), "wd")
   assert runs.experiment_from_dict(stored) == e
+  assert checkpoint.model_config_from_dict(stored["model"]) == e.model
   lr = dataclasses.replace(e, train=dataclasses.replace(e.train, learning_rate=1e-4))
   with pytest.raises(ValueError, match="train.learning_rate") as err:
     trainer.check_resumable(stored, trainer.config_dict(lr), "wd")
-  assert "merge_pullbacks" not in str(err.value) and "scan_unroll" not in str(err.value)
+  assert not any(f in str(err.value) for fields in old.values() for f in fields)
+  assert train_config.drop_speed_only("augment", {"candidate_search": "all", "x": 1}) == {
+      "x": 1}
+
+
+def test_perf_resolve_per_platform_and_bad_values():
+  defaults = dict(fold_biases=True, steps_per_call=100, eval_batch_size=64, sample_ahead=0,
+                  check_every=1, grad_mode="reverse")
+  assert perf.resolve("cpu") == perf.PerfConfig(flat_params=False, candidate_search="loop",
+                                                **defaults)
+  for platform in ("gpu", "cuda", "rocm", "tpu"):
+    assert perf.resolve(platform) == perf.PerfConfig(flat_params=True,
+                                                     candidate_search="all", **defaults)
+  assert perf.resolve() == perf.resolve(jax.default_backend())
+  assert perf.resolve("cpu", check_every=4, flat_params=True).check_every == 4
+  with pytest.raises(ValueError, match="unknown PerfConfig fields \\['conv_impl'\\]"):
+    perf.resolve(conv_impl="gemm")
+  for field, bad in (("flat_params", "auto"), ("fold_biases", None), ("steps_per_call", 0),
+                     ("eval_batch_size", 1.5), ("sample_ahead", -1),
+                     ("candidate_search", "auto"), ("check_every", 0),
+                     ("grad_mode", "backward")):
+    with pytest.raises(ValueError, match=f"PerfConfig.{field}"):
+      perf.resolve(**{field: bad})
+  with pytest.raises(ValueError, match="perf must be a PerfConfig"):
+    perf.or_resolve({"flat_params": True})
+

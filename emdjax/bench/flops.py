@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
+from emdjax import perf as perf_lib
 from emdjax.plan import checks
 from emdjax.plan.config import PlanConfig
 
@@ -78,7 +79,8 @@ def conv_flops(model_config) -> tuple[int, int]:
 
 def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
                encoder_flops: int | None = None,
-               decoder_flops: int | None = None) -> PlanFlops:
+               decoder_flops: int | None = None,
+               perf: perf_lib.PerfConfig | None = None) -> PlanFlops:
   """FLOPs of one plan search.
 
   With ``S = sum_l fan_in_l * fan_out_l`` over M's dense layers, ``I`` instances,
@@ -89,7 +91,7 @@ def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
     voxel mode:   per_iteration = I * (n * 4S + 2 D)
                   setup = E + n * 2S + D
 
-  With ``grad_mode="forward"`` the 6 n tangents ride along every forward operation
+  With ``perf.grad_mode="forward"`` the 6 n tangents ride along every forward operation
   instead of one backward pass: per_iteration = I * (1 + 6 n) * n * 2S (latent) or
   I * (1 + 6 n) * (n * 2S + D) (voxel).
 
@@ -100,10 +102,10 @@ def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
   Args:
     model: a ``ModelConfig`` or a sequence of M's dense ``(fan_in, fan_out)``.
     n: plan length.
-    config: ``mode``, ``num_instances``, ``max_iterations`` and ``grad_mode`` are
-      used.
+    config: ``mode``, ``num_instances`` and ``max_iterations`` are used.
     encoder_flops, decoder_flops: forward FLOPs of E and D for one state; computed
       by ``conv_flops`` when ``model`` is a ``ModelConfig`` and not given.
+    perf: its ``grad_mode`` (None: ``perf.resolve()``'s).
 
   Returns:
     ``PlanFlops``.
@@ -123,14 +125,15 @@ def plan_flops(model: Any, n: int, config: PlanConfig = PlanConfig(), *,
       raise ValueError("decoder_flops is required in voxel mode when model is a list of "
                        "dense sizes")
     decoder_flops = 0
+  forward = perf_lib.or_resolve(perf).grad_mode == "forward"
   s = sum(a * b for a, b in sizes)
   i = config.num_instances
   rows = 1 + 6 * n  # forward mode: the primal and one tangent per plan number
   if config.mode == "latent":
-    per_it = (i * rows * n * 2 * s if config.grad_mode == "forward" else i * n * 4 * s)
+    per_it = i * rows * n * 2 * s if forward else i * n * 4 * s
     setup = 2 * encoder_flops + n * 2 * s + decoder_flops
   else:
-    per_it = (i * rows * (n * 2 * s + decoder_flops) if config.grad_mode == "forward"
+    per_it = (i * rows * (n * 2 * s + decoder_flops) if forward
               else i * (n * 4 * s + 2 * decoder_flops))
     setup = encoder_flops + n * 2 * s + decoder_flops
   return PlanFlops(per_iteration=per_it, setup=setup,

@@ -17,6 +17,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
+from emdjax import perf as perf_lib
 from emdjax import rng
 from emdjax.bench import hlo
 from emdjax.bench.plan import PlanSweep
@@ -53,6 +54,7 @@ def kernels_task(e, *, target: str, grids: Sequence[str], batch_size: int,
   except RuntimeError as err:  # no CUDA plugin here: a usage error that says so
     raise ValueError(str(err)) from err
   device = "H100 (deviceless compile)" if sharding else jax.devices()[0].device_kind
+  platform = "cuda" if sharding else None  # the switches perf.resolve gives the target
   rows = []
 
   def row(program, counts, per, unit, **fields):
@@ -71,43 +73,44 @@ def kernels_task(e, *, target: str, grids: Sequence[str], batch_size: int,
         jax.ShapeDtypeStruct((2000, 4, grid * grid, 3), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3, 6), jnp.float32),
         jax.ShapeDtypeStruct((2000, 3), jnp.int32)), sharding)
-    for k, impl, cd, ahead, search, flat, fold in itertools.product(
-        map(int, steps.steps_per_call), steps.conv_impl, steps.compute_dtype,
-        map(int, steps.sample_ahead), steps.candidate_search, steps.flat_values(),
+    for k, cd, ahead, search, flat, fold in itertools.product(
+        map(int, steps.steps_per_call), steps.compute_dtype,
+        map(int, steps.sample_ahead), steps.search_values(), steps.flat_values(),
         steps.fold_values()):
-      if search == "auto":  # as the target's backend resolves it, not this machine's
-        search = data_config.AUTO_CANDIDATE_SEARCH.get(
-            "cuda" if sharding else jax.default_backend(), "all")
-      if flat == "auto":  # likewise
-        flat = trainer.AUTO_FLAT_PARAMS.get("gpu" if sharding else jax.default_backend(), True)
-      if steps.repeats_a_row(flat, fold):
+      # "auto" as the target's platform resolves it, not this machine's.
+      overrides = {f: x for f, x in (("candidate_search", search), ("flat_params", flat))
+                   if x is not None}
+      perf = perf_lib.resolve(platform, sample_ahead=ahead, fold_biases=fold,
+                              steps_per_call=k, **overrides)
+      if steps.repeats_a_row(perf.flat_params, fold):
         continue
-      ac = data_config.AugmentConfig(batch_size=batch_size, candidate_search=search)
-      mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-      tc = dataclasses.replace(e.train, sample_ahead=ahead, flat_params=flat,
-                               fold_biases=fold)
-      sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
-      run = trainer.make_train_steps(mc, tc, sample_fn, k)
+      ac = data_config.AugmentConfig(batch_size=batch_size)
+      mc = dataclasses.replace(e.model, compute_dtype=cd)
+      tc = e.train
+      sample_fn = lambda d, kk, ac=ac, perf=perf: augment.sample_batch(kk, d, vc, ac,
+                                                                       perf=perf)
+      run = trainer.make_train_steps(mc, tc, sample_fn, k, perf=perf)
       state = hlo.specs(jax.eval_shape(lambda mc=mc, tc=tc: trainer.init_state(mc, tc)),
                         sharding)
       counts = hlo.count(run.lower(state, split).compile().as_text())
       row("train_steps", counts, counts.total() / k, "step", grid=grid, steps_per_call=k,
-          conv_impl=impl, compute_dtype=cd, sample_ahead=ahead, flat_params=flat,
-          fold_biases=fold and flat, candidate_search=search, batch_size=ac.batch_size)
+          compute_dtype=cd, sample_ahead=ahead, flat_params=perf.flat_params,
+          fold_biases=fold and perf.flat_params, candidate_search=perf.candidate_search,
+          batch_size=ac.batch_size)
   params = hlo.specs(jax.eval_shape(lambda: emd.init(rng.stream(0, "init"), e.model)),
                      sharding)
   voxels = hlo.specs(jax.ShapeDtypeStruct(tuple(e.model.voxel_shape), jnp.float32),
                      sharding)
   key = hlo.specs(jax.eval_shape(lambda: jax.random.key(0)), sharding)
   base = dataclasses.replace(e.plan, mode=mode or e.plan.mode)
-  for n, pc, model, cd, prep in sweep.combinations(e.model, base):
-    check = pc.check_every
-    fn = jax.jit(lambda p, s, g, kk, n=n, pc=pc, model=model:
-                 planner.plan(model, p, s, g, n, kk, pc).plan)
+  for n, pc, perf, model, cd, prep in sweep.combinations(e.model, base, platform):
+    check = perf.check_every
+    fn = jax.jit(lambda p, s, g, kk, n=n, pc=pc, perf=perf, model=model:
+                 planner.plan(model, p, s, g, n, kk, pc, perf=perf).plan)
     counts = hlo.count(fn.lower(params, voxels, voxels, key).compile().as_text())
     loop = counts.largest_loop()
     # One while iteration runs check_every search iterations (unrolled).
     row("plan", counts, loop.per_iteration() / check, "iteration", n=n,
         mode=pc.mode, budget=plan_config.budget_name(pc), check_every=check,
-        grad_mode=pc.grad_mode, compute_dtype=cd, prepare=prep)
+        grad_mode=perf.grad_mode, compute_dtype=cd, prepare=prep)
   return rows

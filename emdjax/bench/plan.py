@@ -17,6 +17,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
+from emdjax import perf as perf_lib
 from emdjax import rng
 from emdjax.bench import common, flops
 from emdjax.eval import runs
@@ -31,7 +32,7 @@ class PlanSweep:
 
   Values as the launcher's list flags give them (strings), parsed where the rows are
   made. ``budgets``: ``plan_config.with_budget`` names (empty: the base config's);
-  ``check_every``: ``PlanConfig.check_every`` values (empty: the base config's);
+  ``check_every``, ``grad_modes``: ``PerfConfig`` values (empty: ``perf.resolve``'s);
   ``prepare``: "1" = the planner stacks M's kernels once before its loop
   (``emd.prepare``), "0" = in every iteration.
   """
@@ -43,19 +44,22 @@ class PlanSweep:
   compute_dtypes: Sequence[str]
   prepare: Sequence[str]
 
-  def combinations(self, model_config, base):
-    """``(n, plan config, model, compute dtype, prepare)`` for every combination of
-    lengths, budgets, check_every, gradient modes, dtypes and prepare, the plan
-    configs made from ``base``."""
+  def combinations(self, model_config, base, platform: str | None = None):
+    """``(n, plan config, perf config, model, compute dtype, prepare)`` for every
+    combination of lengths, budgets, check_every, gradient modes, dtypes and prepare,
+    the plan configs made from ``base``, the perf configs ``perf.resolve(platform)``'s
+    with the swept fields."""
     budgets = list(self.budgets) or [plan_config.budget_name(base)]
-    checks = [int(c) for c in self.check_every] or [base.check_every]
+    default = perf_lib.resolve(platform)
+    checks = [int(c) for c in self.check_every] or [default.check_every]
+    grad_modes = list(self.grad_modes) or [default.grad_mode]
     for n, budget, check, grad_mode, cd, prep in itertools.product(
-        map(int, self.lengths), budgets, checks, self.grad_modes, self.compute_dtypes,
+        map(int, self.lengths), budgets, checks, grad_modes, self.compute_dtypes,
         [bool(int(p)) for p in self.prepare]):
-      pc = dataclasses.replace(plan_config.with_budget(base, budget), grad_mode=grad_mode,
-                               check_every=check)
+      pc = plan_config.with_budget(base, budget)
+      perf = perf_lib.resolve(platform, grad_mode=grad_mode, check_every=check)
       model = emd.make_model(dataclasses.replace(model_config, compute_dtype=cd))
-      yield n, pc, (model if prep else model._replace(prepare=None)), cd, prep
+      yield n, pc, perf, (model if prep else model._replace(prepare=None)), cd, prep
 
 
 def plan_task(experiment, *, workdir: str | None, mode: str | None,
@@ -92,13 +96,14 @@ def plan_task(experiment, *, workdir: str | None, mode: str | None,
   start, goal = jax.device_put(vox()), jax.device_put(vox())
   batches = {b: (jax.device_put(vox(b)), jax.device_put(vox(b)))
              for b in map(int, batch_sizes)}
-  for n, pc, model, cd, prep in sweep.combinations(e.model, base):
-    grad_mode, check = pc.grad_mode, pc.check_every
-    count = flops.plan_flops(e.model, n, pc)
+  for n, pc, perf, model, cd, prep in sweep.combinations(e.model, base):
+    grad_mode, check = perf.grad_mode, perf.check_every
+    count = flops.plan_flops(e.model, n, pc, perf=perf)
     first, times = common.timed(lambda r: planner.plan(model, params, start, goal, n,
-                                                       jax.random.fold_in(key, r), pc).plan,
+                                                       jax.random.fold_in(key, r), pc,
+                                                       perf=perf).plan,
                                 max(repeats, 20))
-    iters = int(planner.plan(model, params, start, goal, n, key, pc).iterations)
+    iters = int(planner.plan(model, params, start, goal, n, key, pc, perf=perf).iterations)
     lat = float(np.median(times))
     rows.append({"task": "plan", "config": e.name, "mode": pc.mode, "grad_mode": grad_mode,
                  "budget": plan_config.budget_name(pc), "check_every": check,
@@ -112,7 +117,7 @@ def plan_task(experiment, *, workdir: str | None, mode: str | None,
     for b, (starts, goals) in batches.items():
       first, times = common.timed(lambda r: planner.plan_batch(
           model, params, starts, goals, n, jax.random.split(jax.random.fold_in(key, r), b),
-          pc).plan, repeats)
+          pc, perf=perf).plan, repeats)
       wall = float(np.median(times))
       rows.append({"task": "plan_batch", "config": e.name, "mode": pc.mode,
                    "grad_mode": grad_mode, "budget": plan_config.budget_name(pc),

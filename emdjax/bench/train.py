@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from emdjax import parallel, rng
+from emdjax import perf as perf_lib
 from emdjax.bench import common
 from emdjax.data import augment, voxel
 from emdjax.data import config as data_config
@@ -36,13 +37,12 @@ class StepSettings:
   """The training-step settings a benchmark sweeps, one row per combination.
 
   Values as the launcher's list flags give them (strings), parsed where the rows are
-  made. ``flat_params``: "0", "1" or "auto" (by the platform); ``fold_biases``: "0"
-  or "1"; ``seeds``: seeds trained side by side
-  (1: ``trainer``'s own step).
+  made. ``flat_params``: "0", "1" or "auto" (``perf.resolve``'s for the platform);
+  ``candidate_search``: "loop", "all" or "auto"; ``fold_biases``: "0" or "1";
+  ``seeds``: seeds trained side by side (1: ``trainer``'s own step).
   """
 
   steps_per_call: Sequence[str]
-  conv_impl: Sequence[str]
   compute_dtype: Sequence[str]
   sample_ahead: Sequence[str]
   candidate_search: Sequence[str]
@@ -50,17 +50,28 @@ class StepSettings:
   fold_biases: Sequence[str]
   seeds: Sequence[str]
 
-  def flat_values(self) -> list[bool | str]:
-    """``flat_params`` as TrainConfig.flat_params values ("auto" kept)."""
+  def flat_values(self) -> list[bool | None]:
+    """``flat_params`` as PerfConfig.flat_params values (None: "auto")."""
     values = []
     for f in self.flat_params:
       if f not in ("0", "1", "auto"):
         raise ValueError(f"--flat_params values must be 0, 1 or auto, got {f!r}")
-      values.append("auto" if f == "auto" else f == "1")
+      values.append(None if f == "auto" else f == "1")
     return values
 
+  def search_values(self) -> list[str | None]:
+    """``candidate_search`` as PerfConfig.candidate_search values (None: "auto")."""
+    if any(s not in perf_lib.CANDIDATE_SEARCHES + ("auto",) for s in self.candidate_search):
+      raise ValueError(f"--candidate_search values must be loop, all or auto, got "
+                       f"{self.candidate_search}")
+    return [None if s == "auto" else s for s in self.candidate_search]
+
+  def perf(self, **values) -> perf_lib.PerfConfig:
+    """``perf.resolve`` with the given fields, those that are None left to it."""
+    return perf_lib.resolve(**{k: x for k, x in values.items() if x is not None})
+
   def fold_values(self) -> list[bool]:
-    """``fold_biases`` as TrainConfig.fold_biases values."""
+    """``fold_biases`` as PerfConfig.fold_biases values."""
     if any(f not in ("0", "1") for f in self.fold_biases):
       raise ValueError(f"--fold_biases values must be 0 or 1, got {self.fold_biases}")
     return [f == "1" for f in self.fold_biases]
@@ -95,31 +106,31 @@ def train_task(e, *, grids: Sequence[str], batch_size: int, seed: int, repeats: 
   for grid in map(int, grids):
     vc = voxel_config(e, grid)
     split = common.synthetic_split(grid, 2000, seed)
-    sample = jax.jit(augment.sample_batch, static_argnums=(2, 3))
+    sample = jax.jit(augment.sample_batch, static_argnums=(2, 3), static_argnames="perf")
     key = jax.random.key(seed)
-    augment_configs = {s: data_config.AugmentConfig(batch_size=batch_size,
-                                                    candidate_search=s)
-                       for s in steps.candidate_search}
+    ac = data_config.AugmentConfig(batch_size=batch_size)
     sample_ms = {}  # the sampler alone, once per candidate search
-    for s, ac in augment_configs.items():
-      _, times_s = common.timed(
-          lambda r, ac=ac: sample(jax.random.fold_in(key, r), split, vc, ac),
-          max(repeats, 20))
-      sample_ms[s] = 1e3 * float(np.median(times_s))
-    for k, impl, seeds, cd, ahead, search, flat, fold in itertools.product(
-        map(int, steps.steps_per_call), steps.conv_impl, map(int, steps.seeds),
-        steps.compute_dtype, map(int, steps.sample_ahead), steps.candidate_search,
+    for s in steps.search_values():
+      search = steps.perf(candidate_search=s).candidate_search
+      if search not in sample_ms:
+        _, times_s = common.timed(
+            lambda r, search=search: sample(jax.random.fold_in(key, r), split, vc, ac,
+                                            perf=perf_lib.resolve(candidate_search=search)),
+            max(repeats, 20))
+        sample_ms[search] = 1e3 * float(np.median(times_s))
+    for k, seeds, cd, ahead, search, flat, fold in itertools.product(
+        map(int, steps.steps_per_call), map(int, steps.seeds),
+        steps.compute_dtype, map(int, steps.sample_ahead), steps.search_values(),
         steps.flat_values(), steps.fold_values()):
-      ac = augment_configs[search]
-      mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-      tc = dataclasses.replace(e.train, sample_ahead=ahead, flat_params=flat,
-                               fold_biases=fold)
-      flat = trainer.resolve_flat_params(tc)  # the row says what ran
-      if steps.repeats_a_row(flat, fold):
+      mc = dataclasses.replace(e.model, compute_dtype=cd)
+      tc = e.train
+      perf = steps.perf(sample_ahead=ahead, candidate_search=search, flat_params=flat,
+                        fold_biases=fold, steps_per_call=k)
+      if steps.repeats_a_row(perf.flat_params, fold):  # the row says what ran
         continue
-      sample_fn = lambda d, kk, ac=ac: augment.sample_batch(kk, d, vc, ac)
+      sample_fn = lambda d, kk, perf=perf: augment.sample_batch(kk, d, vc, ac, perf=perf)
       if seeds == 1:
-        run = trainer.make_train_steps(mc, tc, sample_fn, k)
+        run = trainer.make_train_steps(mc, tc, sample_fn, k, perf=perf)
         state = [trainer.init_state(mc, tc)]
 
         def call(_, run=run, state=state):
@@ -127,7 +138,7 @@ def train_task(e, *, grids: Sequence[str], batch_size: int, seed: int, repeats: 
           return out
       else:  # S seeds side by side (vmap), as emdjax.train.multi.train_seeds runs them
         mesh = parallel.make_mesh(jax.devices()[:1])
-        run = multi.make_multi_train_steps(mc, tc, sample_fn, k, mesh)
+        run = multi.make_multi_train_steps(mc, tc, sample_fn, k, mesh, perf=perf)
         one = trainer.init_state(mc, tc)
         # Placed as train_seeds places them: inputs with the shardings the outputs
         # get, or the second call compiles again (measured: a 5x slower "step").
@@ -144,12 +155,13 @@ def train_task(e, *, grids: Sequence[str], batch_size: int, seed: int, repeats: 
       first, times = common.timed(call, repeats)
       per_step = float(np.median(times)) / k
       row = {"task": "train", "config": e.name, "grid": grid, "batch_size": ac.batch_size,
-             "steps_per_call": k, "conv_impl": impl, "compute_dtype": cd, "seeds": seeds,
-             "sample_ahead": ahead, "flat_params": flat, "fold_biases": fold and flat,
-             "candidate_search": search, "first_call_s": first,
+             "steps_per_call": k, "compute_dtype": cd, "seeds": seeds,
+             "sample_ahead": ahead, "flat_params": perf.flat_params,
+             "fold_biases": perf.fold_biases and perf.flat_params,
+             "candidate_search": perf.candidate_search, "first_call_s": first,
              "steps_per_s": 1.0 / per_step, "seed_steps_per_s": seeds / per_step,
              "paper_schedule_min": PAPER_STEPS * per_step / 60,
-             "sample_batch_ms": sample_ms[search],
+             "sample_batch_ms": sample_ms[perf.candidate_search],
              "device": jax.devices()[0].device_kind, **common.peak_memory()}
       rows.append(row)
       print(json.dumps(row), flush=True)
@@ -159,8 +171,8 @@ def train_task(e, *, grids: Sequence[str], batch_size: int, seed: int, repeats: 
 def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
                      calls: int, steps: StepSettings) -> list[dict]:
   """Where a training step's time goes: each module's forward + backward (f32 and
-  bf16), the sampler, the whole gradient computation, and whole steps; per conv_impl
-  and compute_dtype.
+  bf16), the sampler, the whole gradient computation, and whole steps; per
+  compute_dtype.
 
   Args:
     e: the experiment (model and training configuration).
@@ -169,7 +181,8 @@ def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
     seed: of the split, the sampler's key and the parameters.
     repeats: timed calls after the first (at least 3).
     calls: chained calls per timing of a part.
-    steps: ``conv_impl``, ``compute_dtype`` and ``sample_ahead`` are swept.
+    steps: ``compute_dtype`` and ``sample_ahead`` are swept (the other switches:
+      ``perf.resolve``'s for the platform).
   """
   vc = voxel_config(e, grid)
   ac = data_config.AugmentConfig(batch_size=batch_size)
@@ -193,12 +206,14 @@ def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
   vg = lambda f: jax.grad(lambda *a: jnp.sum(f(*a)), argnums=(0, 1))
   names = losses.loss_names(e.train)
   # Whole steps first (they decide the training settings), then the parts.
-  for impl, cd, ahead in itertools.product(
-      steps.conv_impl, steps.compute_dtype, [int(a) for a in steps.sample_ahead]):
-    mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
-    tc = dataclasses.replace(e.train, sample_ahead=ahead)
-    run = trainer.make_train_steps(mc, tc, lambda d, kk: augment.sample_batch(kk, d, vc, ac),
-                                   200)
+  for cd, ahead in itertools.product(steps.compute_dtype,
+                                     [int(a) for a in steps.sample_ahead]):
+    mc = dataclasses.replace(e.model, compute_dtype=cd)
+    tc = e.train
+    perf = perf_lib.resolve(sample_ahead=ahead)
+    run = trainer.make_train_steps(
+        mc, tc, lambda d, kk, perf=perf: augment.sample_batch(kk, d, vc, ac, perf=perf), 200,
+        perf=perf)
     state = [trainer.init_state(mc, tc)]
 
     def call(_, run=run, state=state):
@@ -207,9 +222,9 @@ def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
 
     first, times = common.timed(call, reps)
     add("train step (sampling + grads + update)", 1e3 * float(np.median(times)) / 200,
-        sample_ahead=ahead, conv_impl=impl, compute_dtype=cd, first_call_s=first)
-  for impl, cd in itertools.product(steps.conv_impl, steps.compute_dtype):
-    mc = dataclasses.replace(e.model, conv_impl=impl, compute_dtype=cd)
+        sample_ahead=ahead, compute_dtype=cd, first_call_s=first)
+  for cd in steps.compute_dtype:
+    mc = dataclasses.replace(e.model, compute_dtype=cd)
     enc = lambda p, s, mc=mc: jax.vmap(emd.encode, (None, 0, None))(p, s, mc)
     man = lambda p, c, a, mc=mc: jax.vmap(emd.manipulate, (None, 0, 0, None))(p, c, a, mc)
     c = enc(params, batch.s_before)
@@ -218,15 +233,13 @@ def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
     for dtype in (jnp.float32, jnp.bfloat16) if cd == "float32" else (jnp.float32,):
       cast = lambda t, dtype=dtype: jax.tree.map(lambda x: x.astype(dtype), t)
       p, sb, cc, act = cast(params), cast(batch.s_before), cast(c), cast(batch.action)
-      tag = {"dtype": jnp.dtype(dtype).name, "compute_dtype": cd, "conv_impl": impl}
+      tag = {"dtype": jnp.dtype(dtype).name, "compute_dtype": cd}
       add("encoder fwd", common.per_call_ms(enc, (p, sb), k, reps), **tag)
       add("encoder fwd+bwd", common.per_call_ms(vg(enc), (p, sb), k, reps), **tag)
       sb2 = jnp.concatenate([sb, sb])
       add("encoder fwd+bwd, 2x batch", common.per_call_ms(vg(enc), (p, sb2), k, reps),
           **tag)
-      if impl == steps.conv_impl[0]:  # M has no convolution
-        add("manipulator fwd+bwd", common.per_call_ms(vg(man), (p, cc, act), k, reps),
-            **tag)
+      add("manipulator fwd+bwd", common.per_call_ms(vg(man), (p, cc, act), k, reps), **tag)
       for mode in ("transpose", "resize"):
         mcm = dataclasses.replace(mc, upsample=mode)
         dm = lambda p, c, mcm=mcm: jax.vmap(emd.decode, (None, 0, None))(p, c, mcm)
@@ -234,5 +247,5 @@ def train_parts_task(e, *, grid: int, batch_size: int, seed: int, repeats: int,
             **tag)
     add("loss_grads (all losses)", common.per_call_ms(
         lambda p, b, mc=mc: losses.loss_grads(p, b, mc, names)[1], (params, batch), k, reps),
-        conv_impl=impl, compute_dtype=cd)
+        compute_dtype=cd)
   return rows

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from emdjax import perf as perf_lib
 from emdjax.data import config as config_lib
 from emdjax.data import voxel
 
@@ -171,15 +172,16 @@ def augment_example(key: jax.Array, before: jax.typing.ArrayLike,
 
 def off_cloth_point(key: jax.Array, vertices: jax.typing.ArrayLike,
                     voxel_config: config_lib.VoxelConfig,
-                    augment_config: config_lib.AugmentConfig) -> jax.Array:
+                    augment_config: config_lib.AugmentConfig, *,
+                    perf: perf_lib.PerfConfig | None = None) -> jax.Array:
   """A uniform point of the viewport off the cloth (module docstring).
 
   Args:
     key: PRNG key.
     vertices: [V, 3] metres, the state's frame.
     voxel_config: viewport and mesh subdivision (static).
-    augment_config: ``off_cloth_radius``, ``num_candidates``, ``candidate_search``
-      (static).
+    augment_config: ``off_cloth_radius``, ``num_candidates`` (static).
+    perf: its ``candidate_search`` (static; None: ``perf.resolve()``).
 
   Returns:
     [2] metres. The first of ``num_candidates`` uniform candidates that is off the
@@ -197,9 +199,7 @@ def off_cloth_point(key: jax.Array, vertices: jax.typing.ArrayLike,
     d = jnp.minimum(d, 2 * h - d)  # periodic in the viewport
     return jnp.min(jnp.sum(d * d, axis=-1))
 
-  search = augment_config.candidate_search
-  if search == "auto":
-    search = config_lib.AUTO_CANDIDATE_SEARCH.get(jax.default_backend(), "all")
+  search = perf_lib.or_resolve(perf).candidate_search
   r2 = augment_config.off_cloth_radius**2
   if search == "all":
     d = jax.vmap(dist2)(candidates)
@@ -226,7 +226,8 @@ def off_cloth_point(key: jax.Array, vertices: jax.typing.ArrayLike,
 def failure_action(key: jax.Array, vertices: jax.typing.ArrayLike,
                    action: jax.typing.ArrayLike, hands: jax.typing.ArrayLike,
                    voxel_config: config_lib.VoxelConfig,
-                   augment_config: config_lib.AugmentConfig) -> jax.Array:
+                   augment_config: config_lib.AugmentConfig, *,
+                   perf: perf_lib.PerfConfig | None = None) -> jax.Array:
   """The action of a failure-to-grasp example made from a real one.
 
   Args:
@@ -235,14 +236,15 @@ def failure_action(key: jax.Array, vertices: jax.typing.ArrayLike,
     action: [6] the real action; its displacement is kept.
     hands: scalar int, 1 or 2; a one-handed failure has ``g2 == g1``.
     voxel_config, augment_config: static.
+    perf: as in ``off_cloth_point``.
 
   Returns:
     [6] with both grasp points off the cloth.
   """
   k1, k2 = jax.random.split(key)
-  g1 = off_cloth_point(k1, vertices, voxel_config, augment_config)
+  g1 = off_cloth_point(k1, vertices, voxel_config, augment_config, perf=perf)
   g2 = jnp.where(hands == 1, g1,
-                 off_cloth_point(k2, vertices, voxel_config, augment_config))
+                 off_cloth_point(k2, vertices, voxel_config, augment_config, perf=perf))
   action = jnp.asarray(action)
   return jnp.concatenate([g1, g2, action[4:]]).astype(action.dtype)
 
@@ -301,8 +303,8 @@ def _observe(vertices: jax.Array, voxel_config: config_lib.VoxelConfig) -> jax.A
 
 def sample_batch(key: jax.Array, split: dataset.Split,
                  voxel_config: config_lib.VoxelConfig = config_lib.VoxelConfig(),
-                 augment_config: config_lib.AugmentConfig = config_lib.AugmentConfig()
-                 ) -> Batch:
+                 augment_config: config_lib.AugmentConfig = config_lib.AugmentConfig(),
+                 *, perf: perf_lib.PerfConfig | None = None) -> Batch:
   """One training batch, a pure function of ``key`` (paper, Data Augmentation).
 
   Each row draws a sequence uniformly and a step with ``augment_config.step_probs``
@@ -321,6 +323,8 @@ def sample_batch(key: jax.Array, split: dataset.Split,
     split: ``Split`` with vertices [N, L + 1, V, 3], actions [N, L, 6], hands [N, L].
     voxel_config: static.
     augment_config: static; ``len(step_probs)`` must equal L.
+    perf: how the failure points are searched (``off_cloth_point``; static, None:
+      ``perf.resolve()``); the same batch either way.
 
   Returns:
     ``Batch`` of ``augment_config.batch_size`` examples.
@@ -342,7 +346,7 @@ def sample_batch(key: jax.Array, split: dataset.Split,
   s_before = _observe(before, voxel_config)
   if f == 0:
     return Batch(s_before, action, _observe(after, voxel_config))
-  fail = jax.vmap(lambda k, x, a, h: failure_action(k, x, a, h, voxel_config, ac))(
+  fail = jax.vmap(lambda k, x, a, h: failure_action(k, x, a, h, voxel_config, ac, perf=perf))(
       jax.random.split(k_fail, f), before[b - f:], action[b - f:], hands[b - f:])
   action = jnp.concatenate([action[:b - f], fail])
   s_after = jnp.concatenate([_observe(after[:b - f], voxel_config), s_before[b - f:]])

@@ -30,10 +30,6 @@ class VoxelConfig:
     v.integer_at_least(self, "subdivide", 0)
 
 
-CANDIDATE_SEARCHES = ("auto", "loop", "all")  # AugmentConfig.candidate_search values
-AUTO_CANDIDATE_SEARCH = {"cpu": "loop"}  # per jax backend; any other: "all"
-
-
 @dataclasses.dataclass(frozen=True)
 class AugmentConfig:
   """Training-batch composition and augmentation (paper, Data Augmentation, Training)."""
@@ -52,18 +48,12 @@ class AugmentConfig:
   # taken (the cloth covers at most ~60% of the viewport, so 32 all on the cloth has
   # probability < 1e-7; then the candidate farthest from the cloth is taken).
   num_candidates: int = 32
-  # How the candidates are tested (the same point either way): "loop" one at a time in
-  # a lax.while_loop (about 2 tests on average; the cheapest on a CPU), "all" at once
-  # (no data-dependent loop, which on a GPU costs a device-to-host sync per
-  # iteration), "auto" ("loop" on the CPU, "all" elsewhere; AUTO_CANDIDATE_SEARCH).
-  candidate_search: str = "auto"
 
   def __post_init__(self):
     v.integer_at_least(self, "batch_size", 1)
     v.integer_at_least(self, "failures_per_batch", 0)
     v.positive(self, "off_cloth_radius")
     v.integer_at_least(self, "num_candidates", 1)
-    v.one_of(self, "candidate_search", CANDIDATE_SEARCHES)
     v.not_above(self, "failures_per_batch", "batch_size")
     if (not isinstance(self.step_probs, tuple) or not self.step_probs or
         any(p < 0 for p in self.step_probs) or abs(sum(self.step_probs) - 1) > 1e-6):

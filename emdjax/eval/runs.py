@@ -15,15 +15,18 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
 
 def experiment_from_dict(d: dict[str, Any]) -> configs.Experiment:
   """The ``Experiment`` recorded in a checkpoint's metadata (``dataclasses.asdict``);
-  the train section's speed-only fields (``emdjax.train.config.SPEED_ONLY_STORED_FIELDS``)
+  each section's speed-only fields (``emdjax.train.config.SPEED_ONLY_STORED_FIELDS``)
   are dropped."""
+  def section(name: str, cls):
+    return cls(**_tuples(train_config.drop_speed_only(name, d[name])))
+
   try:
     return configs.Experiment(
         name=d["name"], description=d["description"],
-        model=configs.ModelConfig(**_tuples(d["model"])),
-        train=configs.TrainConfig(**_tuples(train_config.train_config_dict(d["train"]))),
-        voxel=configs.VoxelConfig(**_tuples(d["voxel"])),
-        plan=configs.PlanConfig(**_tuples(d["plan"])))
+        model=section("model", configs.ModelConfig),
+        train=section("train", configs.TrainConfig),
+        voxel=section("voxel", configs.VoxelConfig),
+        plan=section("plan", configs.PlanConfig))
   except (KeyError, TypeError) as e:
     raise ValueError(f"checkpoint metadata does not describe an experiment: {e}") from e
 

@@ -7,7 +7,6 @@ import dataclasses
 from emdjax import _validate as v
 
 
-CONV_IMPLS = ("auto", "xla", "gemm")  # ModelConfig.conv_impl values (layers.resolve_impl)
 COMPUTE_DTYPES = ("float32", "bfloat16")  # ModelConfig.compute_dtype values (layers.cast_inputs)
 
 
@@ -36,11 +35,6 @@ class ModelConfig:
   action_size: int = 6
   upsample: str = "transpose"  # decoder up-convolution: "transpose" or "resize"
   decoder_output: str = "tanh"  # decoder's last activation: "tanh" or "clip" ([0, 1])
-  # How E's and D's convolutions run: "xla" (lax.conv_general_dilated, cuDNN on a GPU),
-  # "gemm" (im2col matrix products, layers.conv_gemm / up_conv_gemm) or "auto" (the
-  # measured faster one for the platform, layers.AUTO_IMPL). Same parameters and the
-  # same function up to float rounding; only speed differs (experiments/benchmark.py).
-  conv_impl: str = "auto"
   # Operand dtype of E's and D's convolutions and M's matrix products: "float32" (the
   # numbers of the paper's model) or "bfloat16" (operands rounded to bfloat16,
   # products accumulated and returned in float32; parameters, activations, losses and
@@ -62,7 +56,6 @@ class ModelConfig:
     v.positive(self, "conv_init", "m_init", "action_init")
     v.one_of(self, "upsample", ("transpose", "resize"))
     v.one_of(self, "decoder_output", ("tanh", "clip"))
-    v.one_of(self, "conv_impl", CONV_IMPLS)
     v.one_of(self, "compute_dtype", COMPUTE_DTYPES)
 
   @property

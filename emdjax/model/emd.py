@@ -45,7 +45,7 @@ class Encoder(nn.Module):
     cfg = self.config
     for layer, features in enumerate(cfg.features):
       x = jnp.tanh(layers.PeriodicConv(features, layers.encoder_strides(layer), cfg.conv_init,
-                                       cfg.conv_impl, cfg.compute_dtype,
+                                       cfg.compute_dtype,
                                        name=f"conv_{layer}")(x))
     return x.reshape(x.shape[0], -1)
 
@@ -77,7 +77,7 @@ def _up_conv_specs(cfg: ModelConfig) -> list[tuple[str, dict[str, Any], tuple[in
   out_features = tuple(reversed(cfg.features[:-1])) + (1,)
   return [(f"upconv_{layer}",
            dict(features=features, out_shape=shapes[n - 1 - layer], mode=cfg.upsample,
-                init_scale=cfg.conv_init, impl=cfg.conv_impl, compute_dtype=cfg.compute_dtype),
+                init_scale=cfg.conv_init, compute_dtype=cfg.compute_dtype),
            shapes[n - layer]) for layer, features in enumerate(out_features)]
 
 

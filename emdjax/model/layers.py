@@ -19,9 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from emdjax.model.config import COMPUTE_DTYPES, CONV_IMPLS
+from emdjax.model.config import COMPUTE_DTYPES
 
-_DIMS = ("NDHWC", "DHWIO", "NDHWC")
 KERNEL = 3  # Table 1: 3x3x3 in every layer of E and D
 
 
@@ -106,14 +105,12 @@ class PeriodicConv(nn.Module):
   features: int
   strides: tuple[int, int, int] = (1, 1, 1)
   init_scale: float = 0.05
-  impl: str = "xla"  # "xla": lax.conv_general_dilated; "gemm": conv_gemm; "auto"
   compute_dtype: str = "float32"  # operands of the convolution (cast_inputs)
 
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     kernel, bias = _kernel_and_bias(self, x.shape[-1])
-    return _periodic_conv(x, kernel, self.strides, resolve_impl(self.impl),
-                          self.compute_dtype) + bias
+    return conv_gemm(x, kernel, self.strides, self.compute_dtype) + bias
 
 
 class PeriodicUpConv(nn.Module):
@@ -134,7 +131,6 @@ class PeriodicUpConv(nn.Module):
   out_shape: tuple[int, int, int]
   mode: str = "transpose"
   init_scale: float = 0.05
-  impl: str = "xla"  # "xla": lax.conv_general_dilated; "gemm": up_conv_gemm; "auto"
   compute_dtype: str = "float32"  # operands of the convolution (cast_inputs)
 
   def _factors(self, in_shape: Sequence[int]) -> tuple[int, ...]:
@@ -144,46 +140,31 @@ class PeriodicUpConv(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     factors = self._factors(x.shape[1:4])
-    impl = resolve_impl(self.impl)
     if self.has_variable("params", PHASE_WEIGHT):  # prepared (emd.prepare, self.prepared)
       bias = self.param("bias", nn.initializers.zeros, (self.features,), jnp.float32)
       y = up_conv_gemm(x, None, factors, self.compute_dtype,
                        weight=self.get_variable("params", PHASE_WEIGHT))
     else:
       kernel, bias = _kernel_and_bias(self, x.shape[-1])
-      y = self._up_conv(x, kernel, factors, impl)
+      y = self._up_conv(x, kernel, factors)
     y = y[:, :self.out_shape[0], :self.out_shape[1], :self.out_shape[2]]
     return y + bias
 
-  def _up_conv(self, x: jax.Array, kernel: jax.Array, factors: tuple[int, ...],
-               impl: str) -> jax.Array:
+  def _up_conv(self, x: jax.Array, kernel: jax.Array, factors: tuple[int, ...]) -> jax.Array:
     if self.mode == "resize" or factors == (1, 1, 1):
       for axis, f in enumerate(factors):
         x = jnp.repeat(x, f, axis=axis + 1)
-      return _periodic_conv(x, kernel, (1, 1, 1), impl, self.compute_dtype)
-    if self.mode == "transpose" and impl == "gemm":
-      return up_conv_gemm(x, kernel, factors, self.compute_dtype)
+      return conv_gemm(x, kernel, (1, 1, 1), self.compute_dtype)
     if self.mode == "transpose":
-      # Factor f turns n voxels into f (n - 1) + 1 dilated entries; f n outputs of a
-      # VALID 3-kernel need f n + 2. z: zero pad (1, f), as a 'SAME' transposed
-      # convolution. x, y with f > 1: append the first voxel (wrap) before dilation,
-      # then pad (1, 0): the low border is the wrapped trailing zero. x, y with f = 1:
-      # the ordinary wrapped border.
-      (x, kernel), acc = cast_inputs(self.compute_dtype, x, kernel)
-      wrap = [(0, 0)] + [(0, 1) if f > 1 else (1, 1) for f in factors[:2]] + [(0, 0)] * 2
-      x = jnp.pad(x, wrap, mode="wrap")
-      pads = [(1, 0) if f > 1 else (0, 0) for f in factors[:2]] + [(1, factors[2])]
-      return jax.lax.conv_general_dilated(x, kernel, (1, 1, 1), pads, lhs_dilation=factors,
-                                          dimension_numbers=_DIMS, preferred_element_type=acc)
+      return up_conv_gemm(x, kernel, factors, self.compute_dtype)
     raise ValueError(f"PeriodicUpConv.mode must be 'transpose' or 'resize', got {self.mode!r}")
 
   def prepared(self, kernel: jax.Array, in_shape: Sequence[int]) -> jax.Array | None:
     """The GEMM weight ``__call__`` would build from ``kernel`` for an input of spatial
     shape ``in_shape`` (``phase_weight``, in the compute dtype), or None where this
-    layer does not multiply by one (not a gemm transposed up-convolution)."""
+    layer does not multiply by one (not a transposed up-convolution)."""
     factors = self._factors(in_shape)
-    if (self.mode != "transpose" or factors == (1, 1, 1)
-        or resolve_impl(self.impl) != "gemm"):
+    if self.mode != "transpose" or factors == (1, 1, 1):
       return None
     (w,), _ = cast_inputs(self.compute_dtype, phase_weight(kernel, factors))
     return w
@@ -192,31 +173,6 @@ class PeriodicUpConv(nn.Module):
 # The parameter name of a prepared up-convolution's GEMM weight (PeriodicUpConv.prepared;
 # it replaces the layer's "kernel", for calls that never train it, e.g. a planner's).
 PHASE_WEIGHT = "phase_weight"
-
-
-IMPLS = CONV_IMPLS
-# What "auto" picks per JAX platform, by measurement (experiments/benchmark.py
-# --task=train_parts; BUILD_NOTES.md "Convolutions as GEMMs"): the whole C4 training
-# step took 4.8 s (xla) vs 0.35 s (gemm) on the 2-core CPU and 13.8 ms vs 1.77 ms on
-# one H100 80GB; unlisted platforms: "xla".
-AUTO_IMPL = {"cpu": "gemm", "gpu": "gemm"}
-
-
-def resolve_impl(impl: str) -> str:
-  """``impl`` with ``"auto"`` replaced by the choice for the default JAX platform."""
-  if impl not in IMPLS:
-    raise ValueError(f"convolution impl must be one of {IMPLS}, got {impl!r}")
-  return AUTO_IMPL.get(jax.default_backend(), "xla") if impl == "auto" else impl
-
-
-def _periodic_conv(x: jax.Array, kernel: jax.Array, strides: Sequence[int], impl: str,
-                   compute_dtype: str = "float32") -> jax.Array:
-  """The 3x3x3 convolution of ``PeriodicConv`` (no bias) by a resolved ``impl``."""
-  if impl == "gemm":
-    return conv_gemm(x, kernel, strides, compute_dtype)
-  (x, kernel), acc = cast_inputs(compute_dtype, x, kernel)
-  return jax.lax.conv_general_dilated(periodic_pad(x), kernel, strides, "VALID",
-                                      dimension_numbers=_DIMS, preferred_element_type=acc)
 
 
 def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
@@ -236,8 +192,8 @@ def conv_gemm(x: jax.Array, kernel: jax.Array, strides: Sequence[int],
     compute_dtype: operand dtype (``cast_inputs``); the unfolding runs in it too.
 
   Returns:
-    [N, ceil(X/sx), ceil(Y/sy), ceil(Z/sz), F], equal to the ``"xla"`` convolution up
-    to float rounding.
+    [N, ceil(X/sx), ceil(Y/sy), ceil(Z/sz), F]: the periodic convolution (equal to XLA's
+    ``conv_general_dilated`` of the padded map up to float rounding; the tests' oracle).
   """
   (x, kernel), acc = cast_inputs(compute_dtype, x, kernel)
   out = conv_output_shape(x.shape[1:4], strides)

@@ -9,9 +9,6 @@ from typing import NamedTuple
 from emdjax import _validate as v
 
 
-GRAD_MODES = ("reverse", "forward")
-
-
 @dataclasses.dataclass(frozen=True)
 class PlanConfig:
   """iRprop- search through EM^nD. Defaults: the paper's values, except the fields
@@ -48,15 +45,6 @@ class PlanConfig:
   # plans otherwise reach grasps metres off the cloth). False: the paper's search.
   clip_actions: bool = True
   grasp_bound: float = 1.0
-  # Iterations per while-loop trip (the stop test runs once per trip). Results do not
-  # depend on it; on a GPU larger values save the per-trip device->host round trip.
-  check_every: int = 1
-  # How the action gradient is computed: "reverse" (one backward pass through E M^n
-  # [D]) or "forward" (forward-mode: the 6 n action tangents ride along the forward
-  # pass as extra GEMM rows, so no backward pass; same gradient up to rounding). Both
-  # give the same plans; forward does ~3n times the FLOPs of reverse in half the
-  # kernels, a trade for a launch-bound GPU (BUILD_NOTES.md, "Planner").
-  grad_mode: str = "reverse"
   # Closed loop only (Algorithm 2; beyond the paper, which replans from random plans
   # every round): each replanning round starts one search instance from the
   # unexecuted rest of the previous round's plan (``plan_batch(warm_plans=)``); the
@@ -65,10 +53,9 @@ class PlanConfig:
 
   def __post_init__(self):
     v.one_of(self, "mode", ("latent", "voxel"))
-    v.one_of(self, "grad_mode", GRAD_MODES)
     v.one_of(self, "clip_actions", (True, False))
     v.one_of(self, "warm_start", (True, False))
-    for f in ("num_instances", "max_iterations", "patience", "check_every"):
+    for f in ("num_instances", "max_iterations", "patience"):
       v.integer_at_least(self, f, 1)
     v.positive(self, "eta_plus", "eta_minus", "step_init", "step_min", "step_max",
                "grasp_range", "max_displacement", "grasp_bound")

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from emdjax import rng
+from emdjax.perf import PerfConfig
 from emdjax.plan import costs as costs_lib
 from emdjax.plan import planner
 from emdjax.plan.config import PlanConfig
@@ -143,7 +144,8 @@ def costs_at(costs: Costs, t: int) -> Sequence[costs_lib.Cost] | None:
 
 def closed_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typing.ArrayLike,
                 n: int, key: jax.Array, config: PlanConfig, step: Step,
-                observe: Observe, *, costs: Costs = None) -> Execution:
+                observe: Observe, *, costs: Costs = None,
+                perf: PerfConfig | None = None) -> Execution:
   """Algorithm 2: plan n steps, execute the first, observe, replan n - 1, ...
 
   The plan before step ``t`` (``t = 0..n-1``) uses key ``fold_in(key, t)``
@@ -160,6 +162,7 @@ def closed_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typi
     costs: planning costs (``planner.plan``'s ``costs``), or a callable ``t -> costs``
       called before round ``t`` (after step ``t - 1`` was executed), e.g. to express a
       region in the frame of the current state.
+    perf: the planner's speed switches, as in ``planner.plan``.
 
   Returns:
     ``Execution`` with n executed steps.
@@ -170,7 +173,7 @@ def closed_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typi
   actions, predicted, planned, plan_losses = [], [], [], []
   for t in range(n):
     result = planner.plan(model, params, achieved[-1], goal, n - t, rng.step_key(key, t),
-                          config, costs=costs_at(costs, t))
+                          config, costs=costs_at(costs, t), perf=perf)
     action = np.asarray(result.plan[0])
     predicted.append(np.asarray(planner.predict(model, params, achieved[-1], action[None]))[0])
     planned.append(np.asarray(result.predicted))
@@ -183,7 +186,7 @@ def closed_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typi
 
 def open_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typing.ArrayLike,
               n: int, key: jax.Array, config: PlanConfig, step: Step,
-              observe: Observe) -> Execution:
+              observe: Observe, *, perf: PerfConfig | None = None) -> Execution:
   """Plan once for n steps and execute the whole plan without re-observing.
 
   The plan uses key ``fold_in(key, 0)``, the same as the first plan of
@@ -197,7 +200,8 @@ def open_loop(model, params, start_vertices: np.ndarray, goal_voxels: jax.typing
   """
   start, goal, n = _check_inputs(start_vertices, goal_voxels, n, step, observe)
   first = _observe(observe, start, goal.shape)
-  result = planner.plan(model, params, first, goal, n, rng.step_key(key, 0), config)
+  result = planner.plan(model, params, first, goal, n, rng.step_key(key, 0), config,
+                        perf=perf)
   plan = np.asarray(result.plan)
   predicted = list(np.asarray(planner.predict(model, params, first, plan)))
   vertices, achieved = [start], [first]

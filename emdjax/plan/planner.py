@@ -37,7 +37,9 @@ Design decisions (measurements in BUILD_NOTES.md, "Planner"):
   max_displacement]``; without it the search moves every coordinate freely, as in the
   paper.
 - Static (recompile when changed): ``n``, the model, ``mode``, ``num_instances``,
-  ``max_iterations``, ``patience``, ``check_every``, ``grad_mode``, ``clip_actions``.
+  ``max_iterations``, ``patience``, ``clip_actions``, and the speed switches
+  ``check_every`` and ``grad_mode`` (keyword ``perf``, an ``emdjax.perf.PerfConfig``;
+  None: ``perf.resolve()``; they do not change the plans).
   Everything else in ``PlanConfig`` is traced, so sweeping e.g. ``eta_plus`` does not
   recompile.
 - The loss is a weighted sum of cost terms (``emdjax.plan.costs``; keyword
@@ -57,6 +59,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
+from emdjax import perf as perf_lib
 from emdjax.optim import irprop
 from emdjax.plan import checks
 from emdjax.plan import costs as costs_lib
@@ -124,9 +127,11 @@ class _Static(NamedTuple):
   clip_actions: bool = True
 
 
-def _static(config: PlanConfig, terms: tuple = ()) -> _Static:
-  return _Static(config.mode, config.max_iterations, config.patience, config.check_every,
-                 terms, config.grad_mode, config.clip_actions)
+def _static(config: PlanConfig, terms: tuple = (),
+            perf: perf_lib.PerfConfig | None = None) -> _Static:
+  perf = perf_lib.or_resolve(perf)
+  return _Static(config.mode, config.max_iterations, config.patience, perf.check_every,
+                 terms, perf.grad_mode, config.clip_actions)
 
 
 def value_and_forward_grad(fun: Callable) -> Callable:
@@ -390,7 +395,8 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
          goal_voxels: jax.typing.ArrayLike, n: int, key: jax.Array,
          config: PlanConfig = PlanConfig(), *,
          init_plans: jax.typing.ArrayLike | None = None,
-         costs: Sequence[costs_lib.Cost] | None = None) -> PlanResult:
+         costs: Sequence[costs_lib.Cost] | None = None,
+         perf: perf_lib.PerfConfig | None = None) -> PlanResult:
   """An n-step plan from ``start_voxels`` to ``goal_voxels`` (Algorithm 1).
 
   One jitted program (compiled once per model, ``n``, instance count and the static
@@ -414,6 +420,8 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
       ``costs.default_costs``). The set of term functions is static; weights and
       data are traced (changing them does not recompile). ``goal_voxels`` is passed
       to the terms as ``ctx.goal`` (a region goal may pass any voxels of the shape).
+    perf: ``check_every`` and ``grad_mode`` (``emdjax.perf.PerfConfig``; None:
+      ``perf.resolve()``); static, the same plans either way.
 
   Returns:
     ``PlanResult``: best ``plan [n, 6]``, its ``loss``, ``predicted`` voxels, the
@@ -436,18 +444,19 @@ def plan(model, params, start_voxels: jax.typing.ArrayLike,
     num = init_plans.shape[0]
   return _plan_jit(model, params, checks.as_voxels(start_voxels),
                    checks.as_voxels(goal_voxels), key, init_plans, _hyper(config),
-                   cost_args, n=n, num=num, static=_static(config, terms))
+                   cost_args, n=n, num=num, static=_static(config, terms, perf))
 
 
 def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
                goal_voxels: jax.typing.ArrayLike, n: int, keys: jax.Array,
                config: PlanConfig = PlanConfig(), *,
                costs: Sequence[costs_lib.Cost] | None = None,
-               warm_plans: jax.typing.ArrayLike | None = None) -> PlanResult:
+               warm_plans: jax.typing.ArrayLike | None = None,
+               perf: perf_lib.PerfConfig | None = None) -> PlanResult:
   """``plan`` for B tasks in one jitted call (``jit(vmap(plan))``).
 
   Args:
-    model, params, n, config: as in ``plan``.
+    model, params, n, config, perf: as in ``plan``.
     start_voxels: [B, X, Y, Z].
     goal_voxels: [B, X, Y, Z].
     keys: [B] PRNG keys (or [B, 2] uint32 raw keys), one per task.
@@ -472,8 +481,8 @@ def plan_batch(model, params, start_voxels: jax.typing.ArrayLike,
     warm_plans = checks.check_warm_plans(warm_plans, s.shape[0], n)
   return _plan_batch_jit(model, params, checks.as_voxels(start_voxels),
                          checks.as_voxels(goal_voxels), keys, _hyper(config), cost_args,
-                         n=n, num=config.num_instances, static=_static(config, terms),
-                         warm=warm_plans)
+                         n=n, num=config.num_instances,
+                         static=_static(config, terms, perf), warm=warm_plans)
 
 
 def start_losses(model, params, start_voxels: jax.typing.ArrayLike,
@@ -507,7 +516,8 @@ def _start_losses_jit(model, params, starts, goals, cost_args, terms):
 def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
               goal_voxels: jax.typing.ArrayLike, max_n: int, key: jax.Array,
               config: PlanConfig = PlanConfig(), *,
-              costs: Sequence[costs_lib.Cost] | None = None) -> AutoPlanResult:
+              costs: Sequence[costs_lib.Cost] | None = None,
+              perf: perf_lib.PerfConfig | None = None) -> AutoPlanResult:
   """A plan of unknown length: searches lengths 1..max_n at once (paper, Future Work).
 
   Runs ``num_instances`` searches for every length ``k`` side by side in one
@@ -521,7 +531,7 @@ def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
   ``max_n`` times a single ``max_n``-step search.
 
   Args:
-    model, params, start_voxels, goal_voxels, key, config: as in ``plan``.
+    model, params, start_voxels, goal_voxels, key, config, perf: as in ``plan``.
     max_n: the longest plan considered (static, >= 1).
     costs: as in ``plan``; terms see ``ctx.steps`` (1 for the used steps), and the
       constraint terms ignore unused steps.
@@ -536,7 +546,7 @@ def plan_auto(model, params, start_voxels: jax.typing.ArrayLike,
   return _plan_auto_jit(model, params, checks.as_voxels(start_voxels),
                         checks.as_voxels(goal_voxels), key, _hyper(config), cost_args,
                         max_n=max_n, num=config.num_instances,
-                        static=_static(config, terms))
+                        static=_static(config, terms, perf))
 
 
 def predict(model, params, start_voxels: jax.typing.ArrayLike,

@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from emdjax import rng
+from emdjax.perf import PerfConfig
 from emdjax.plan import execute
 from emdjax.plan import planner
 from emdjax.plan.config import PlanConfig
@@ -50,7 +51,8 @@ def closed_loop_with_recovery(model, params, start_vertices: np.ndarray,
                               config: PlanConfig, step: execute.Step,
                               observe: execute.Observe, *, threshold: float = 0.02,
                               max_extra: int = 2,
-                              costs: execute.Costs = None) -> RecoveryExecution:
+                              costs: execute.Costs = None,
+                              perf: PerfConfig | None = None) -> RecoveryExecution:
   """Algorithm 2 with failure recovery (see the module docstring).
 
   Args:
@@ -61,6 +63,7 @@ def closed_loop_with_recovery(model, params, start_vertices: np.ndarray,
       voxels of the paper's grid, about a third of a flat 1.4 m cloth's footprint.
     max_extra: most extra steps (recoveries), >= 0.
     costs: as in ``execute.closed_loop``; a callable gets the round index.
+    perf: as in ``execute.closed_loop``.
 
   Returns:
     ``RecoveryExecution``.
@@ -77,7 +80,7 @@ def closed_loop_with_recovery(model, params, start_vertices: np.ndarray,
   remaining, extra, r = n, 0, 0
   while remaining > 0:
     result = planner.plan(model, params, achieved[-1], goal, remaining, rng.step_key(key, r),
-                          config, costs=execute.costs_at(costs, r))
+                          config, costs=execute.costs_at(costs, r), perf=perf)
     action = np.asarray(result.plan[0])
     one_step = np.asarray(planner.predict(model, params, achieved[-1], action[None]))[0]
     vertices.append(execute._step(step, vertices[-1], action))  # pylint: disable=protected-access

@@ -26,6 +26,7 @@ import orbax.checkpoint as ocp
 
 from emdjax.model import emd
 from emdjax.model.config import ModelConfig
+from emdjax.train import config as train_config
 
 KINDS = ("last", "best")
 _KEEP = {"last": 2, "best": 1}
@@ -160,7 +161,9 @@ def _pick(workdir: str, kind: str, step: int | None) -> int:
 
 
 def model_config_from_dict(d: dict[str, Any]) -> ModelConfig:
-  """The ``ModelConfig`` of a metadata dict (JSON lists back to tuples)."""
+  """The ``ModelConfig`` of a metadata dict (JSON lists back to tuples); speed-only
+  fields it lacks (``train.config.SPEED_ONLY_STORED_FIELDS``) are dropped."""
+  d = train_config.drop_speed_only("model", d)
   fields = {f.name for f in dataclasses.fields(ModelConfig)}
   unknown = set(d) - fields
   if unknown:

@@ -3,7 +3,7 @@
 ``train_seeds`` trains one configuration once per seed, each run in its own workdir;
 ``trainer.train`` is its case of one seed on one device. For every run:
 
-- Steps run ``TrainConfig.steps_per_call`` at a time inside one jitted ``lax.scan``
+- Steps run ``PerfConfig.steps_per_call`` at a time inside one jitted ``lax.scan``
   that also samples the batches (``sample_fn(data, key)``), with the states' buffers
   donated. The batch key of step ``t`` of seed ``s`` is
   ``rng.step_key(rng.stream(s, "augment"), t)``, so the numbers do not depend on how
@@ -61,6 +61,7 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from emdjax import parallel
+from emdjax import perf as perf_lib
 from emdjax import rng
 from emdjax.model import emd
 from emdjax.model.config import ModelConfig
@@ -72,12 +73,13 @@ from emdjax.train.config import TrainConfig
 
 def make_multi_train_steps(model_config: ModelConfig, train_config: TrainConfig,
                            sample_fn: Callable, num_steps: int,
-                           mesh: jax.sharding.Mesh) -> Callable:
+                           mesh: jax.sharding.Mesh, *,
+                           perf: perf_lib.PerfConfig | None = None) -> Callable:
   """Jitted ``steps(states, keys, data) -> (states, losses)`` for stacked seeds.
 
   Cached: the fields of ``train_config`` that only schedule a run (seed, number
-  of steps, logging, checkpointing, steps per call) do not make a new program, so a
-  resumed or longer run, or another set of seeds, reuses the compiled one.
+  of steps, logging, checkpointing) do not make a new program, so a resumed or longer
+  run, or another set of seeds, reuses the compiled one.
 
   Args:
     model_config, train_config: the configuration (its seed is not used: each seed's
@@ -85,6 +87,7 @@ def make_multi_train_steps(model_config: ModelConfig, train_config: TrainConfig,
     sample_fn: ``sample_fn(data, key) -> batch``, as in ``trainer.train``.
     num_steps: steps per call (static).
     mesh: 1-D mesh; the seed axis is split over it.
+    perf: as in ``trainer.make_train_steps`` (None: ``perf.resolve()``).
 
   Returns:
     ``steps``: ``states`` a ``TrainState`` with a leading seed axis S (a multiple of
@@ -93,16 +96,17 @@ def make_multi_train_steps(model_config: ModelConfig, train_config: TrainConfig,
     name to [S, num_steps].
   """
   schedule_free = dataclasses.replace(train_config, seed=0, num_steps=1, log_every=1,
-                                      checkpoint_every=1, steps_per_call=1)
-  return _multi_train_steps(model_config, schedule_free, sample_fn, num_steps, mesh)
+                                      checkpoint_every=1)
+  return _multi_train_steps(model_config, schedule_free, sample_fn, num_steps, mesh,
+                            perf_lib.or_resolve(perf))
 
 
 @functools.lru_cache(maxsize=32)
-def _multi_train_steps(model_config, train_config, sample_fn, num_steps, mesh):
+def _multi_train_steps(model_config, train_config, sample_fn, num_steps, mesh, perf):
   def one(state, k_augment, data):
-    body = trainer.steps_body(sample_fn, num_steps, train_config, k_augment)
+    body = trainer.steps_body(sample_fn, num_steps, train_config, k_augment, perf=perf)
     # Each seed's parameters flat, as trainer.make_train_steps carries them.
-    return trainer.run_steps(body, state, data, model_config, train_config)
+    return trainer.run_steps(body, state, data, model_config, train_config, perf=perf)
 
   seeds = P(mesh.axis_names[0])
   # check_vma=False: the sampler's while loops start from constants that shard_map's
@@ -162,7 +166,7 @@ def _row(x: jax.Array, i: int) -> jax.Array:
 
 def _place(states: list[trainer.TrainState], seeds: list[int], sample_fn: Callable,
            data: Any, model_config: ModelConfig, train_config: TrainConfig,
-           mesh: jax.sharding.Mesh) -> _Placement:
+           mesh: jax.sharding.Mesh, perf: perf_lib.PerfConfig) -> _Placement:
   """The runs' states and ``data`` on ``mesh``, with their programs.
 
   One run on one device: its state as it is, stepped by ``trainer.make_train_steps``
@@ -173,7 +177,7 @@ def _place(states: list[trainer.TrainState], seeds: list[int], sample_fn: Callab
     state, data = jax.device_put((states[0], data), mesh.devices.flat[0])
 
     def make_one(n: int) -> Callable:
-      steps = trainer.make_train_steps(model_config, train_config, sample_fn, n)
+      steps = trainer.make_train_steps(model_config, train_config, sample_fn, n, perf=perf)
       return lambda state: steps(state, data)
 
     return _Placement(state, make_one, lambda tree, i: tree)
@@ -183,7 +187,7 @@ def _place(states: list[trainer.TrainState], seeds: list[int], sample_fn: Callab
   data = jax.device_put(data, parallel.replicated(mesh))
 
   def make_stacked(n: int) -> Callable:
-    steps = make_multi_train_steps(model_config, train_config, sample_fn, n, mesh)
+    steps = make_multi_train_steps(model_config, train_config, sample_fn, n, mesh, perf=perf)
     return lambda states: steps(states, keys, data)
 
   return _Placement(stacked, make_stacked,
@@ -284,7 +288,8 @@ def train_seeds(experiment, seeds: Sequence[int], sample_fn: Callable, data: Any
                 workdirs: Sequence[str], *,
                 devices: Sequence[jax.Device] | jax.sharding.Mesh | None = None,
                 progress: bool = True,
-                time_limit_s: float | None = None) -> list[dict[str, Any]]:
+                time_limit_s: float | None = None,
+                perf: perf_lib.PerfConfig | None = None) -> list[dict[str, Any]]:
   """Trains ``experiment`` once per seed, side by side, each run in its own workdir.
 
   Args:
@@ -306,6 +311,9 @@ def train_seeds(experiment, seeds: Sequence[int], sample_fn: Callable, data: Any
       each jitted call): validate, save the last (and, if improved, the best)
       checkpoints, return. A later call with the same workdirs resumes from there.
       The extra validation counts towards the plateau rule like a scheduled one.
+    perf: the speed switches (``emdjax.perf.PerfConfig``: ``steps_per_call``,
+      ``eval_batch_size``, ``sample_ahead``, ``flat_params``, ``fold_biases``; None:
+      ``perf.resolve()``); none changes the numbers beyond float rounding.
 
   Returns:
     One summary per seed, in order: ``step``, ``learning_rate``, ``best_val_loss_s``,
@@ -323,6 +331,7 @@ def train_seeds(experiment, seeds: Sequence[int], sample_fn: Callable, data: Any
   seeds, workdirs = _check_args(seeds, workdirs)
   mesh = parallel.as_mesh(devices)
   mc, tc = experiment.model, experiment.train
+  perf = perf_lib.or_resolve(perf)
   experiments = [dataclasses.replace(experiment, train=dataclasses.replace(tc, seed=s))
                  for s in seeds]
   names = losses_lib.loss_names(tc)
@@ -331,9 +340,9 @@ def train_seeds(experiment, seeds: Sequence[int], sample_fn: Callable, data: Any
   opened = [_open_run(e, w, step) for e, w in zip(experiments, workdirs)]
   runs = [r for r, _ in opened]
   placed = _place([s for _, s in opened], seeds, sample_fn, data, mc, experiments[0].train,
-                  mesh)
+                  mesh, perf)
   states = placed.states
-  evaluate = trainer.make_evaluate(mc, tc.eval_batch_size)
+  evaluate = trainer.make_evaluate(mc, perf.eval_batch_size)
   val_on = {}  # device -> that device's copy of the validation set
 
   def evaluate_all(states) -> list[float]:
@@ -369,7 +378,7 @@ def train_seeds(experiment, seeds: Sequence[int], sample_fn: Callable, data: Any
                   dynamic_ncols=True, desc=f"{experiment.name} x{len(runs)}")
   try:
     while step < tc.num_steps and not all(r.diverged for r in runs):
-      n = min(tc.steps_per_call, tc.num_steps - step,
+      n = min(perf.steps_per_call, tc.num_steps - step,
               *(every - step % every for every in (tc.log_every, tc.eval_every,
                                                    tc.checkpoint_every)))
       if n not in programs:
@@ -478,14 +487,15 @@ def train_seeds_on_dataset(experiment, seeds: Sequence[int], data_dir: str,
                            workdirs: Sequence[str], augment_config: Any = None, *,
                            devices: Sequence[jax.Device] | jax.sharding.Mesh | None = None,
                            progress: bool = True,
-                           time_limit_s: float | None = None) -> list[dict[str, Any]]:
+                           time_limit_s: float | None = None,
+                           perf: perf_lib.PerfConfig | None = None) -> list[dict[str, Any]]:
   """``train_seeds`` on a generated dataset: the paper's sampler, its whole validation
   split (``trainer.dataset_inputs``).
 
   Args:
     experiment: the configuration (``experiment.voxel`` decides what the net sees;
       its ``subdivide`` is set from the dataset's grid).
-    seeds, workdirs, devices, progress, time_limit_s: as in ``train_seeds``.
+    seeds, workdirs, devices, progress, time_limit_s, perf: as in ``train_seeds``.
     data_dir: a dataset written by ``emdjax.sim.generate`` (train and validation
       splits are used).
     augment_config: ``emdjax.data.config.AugmentConfig`` (default: the paper's).
@@ -493,10 +503,10 @@ def train_seeds_on_dataset(experiment, seeds: Sequence[int], data_dir: str,
   Returns:
     One summary per seed, each with ``num_val`` (validation examples) added.
   """
-  inputs = trainer.dataset_inputs(experiment, data_dir, augment_config)
+  inputs = trainer.dataset_inputs(experiment, data_dir, augment_config, perf=perf)
   summaries = train_seeds(inputs.experiment, seeds, inputs.sample_fn, inputs.train_split,
                           inputs.val, workdirs, devices=devices, progress=progress,
-                          time_limit_s=time_limit_s)
+                          time_limit_s=time_limit_s, perf=perf)
   return [{**s, "num_val": inputs.num_val} for s in summaries]
 
 

@@ -3,8 +3,9 @@
 The pieces of one seed's training: its ``TrainState`` and update rule
 (``init_state``, ``make_optimizer``, the learning rate in the optimizer state via
 ``optax.inject_hyperparams``, so changing it does not recompile), the jitted steps
-(``make_train_step``; ``make_train_steps``: ``TrainConfig.steps_per_call`` steps in
-one ``lax.scan`` that also samples the batches, the state's buffers donated),
+(``make_train_step``; ``make_train_steps``: steps in one ``lax.scan`` that also
+samples the batches, the state's buffers donated; how they run is an
+``emdjax.perf.PerfConfig``, keyword ``perf``, None: ``perf.resolve()``),
 validation on a whole set (``make_evaluate``), the resume check
 (``check_resumable``), the metrics log (``MetricsLog``) and the inputs of a
 generated dataset (``dataset_inputs``).
@@ -28,26 +29,21 @@ import numpy as np
 import optax
 from jax.flatten_util import ravel_pytree
 
+from emdjax import perf as perf_lib
 from emdjax import rng
 from emdjax.model import emd
 from emdjax.model.config import ModelConfig
 from emdjax.optim import manhattan
 from emdjax.train import losses as losses_lib
-from emdjax.train.config import AUTO_FLAT_PARAMS, TrainConfig, train_config_dict
+from emdjax.train.config import TrainConfig, drop_speed_only
 
 if TYPE_CHECKING:
   from emdjax.configs import Experiment
 
 # TrainConfig fields that do not change the numbers of a run: a run may resume with
-# other values (e.g. a larger num_steps to train on).
-RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every", "steps_per_call",
-                    "sample_ahead")
-# Model and train fields that change speed, not the function (a resume with another
-# value is not bit-identical, as one on another platform is not). flat_params: the
-# same bits for the Manhattan rules on the CPU, last-bit rounding for C7's SGD.
-# fold_biases: M's biases summed inside its GEMMs (float rounding only).
-RESUMABLE_MODEL_FIELDS = ("conv_impl",)
-RESUMABLE_ROUNDING_FIELDS = ("flat_params", "fold_biases")
+# other values (e.g. a larger num_steps to train on). The speed switches
+# (``emdjax.perf.PerfConfig``) are not stored with a run, so a resume may change them.
+RESUMABLE_FIELDS = ("num_steps", "log_every", "checkpoint_every")
 
 
 class TrainState(NamedTuple):
@@ -102,7 +98,7 @@ def _step_tree(params: Any, *, fold_biases: bool) -> Any:
   copy every kernel in the forward pass and again in the backward pass
   (BUILD_NOTES.md, "Kernel launches"). The zero rows stay zero: their gradient is a sum of
   products with the zero-padded inputs, 0, and so is their update under the
-  stateless rules ``flat_params`` allows. With ``fold_biases`` (``TrainConfig``) M's
+  stateless rules ``flat_params`` allows. With ``fold_biases`` (``PerfConfig``) M's
   biases are rows of those kernels (``emd.stack_transitions(fold_bias=True)``)."""
   m = emd.stack_transitions(params["manipulator"], emd.K_ALIGN, fold_biases)
   return {**params, "manipulator": {emd.PREPARED: m}}
@@ -142,7 +138,7 @@ def flatten_params(params: Any, *, fold_biases: bool) -> FlatParams:
   """``params`` in the carried layout of ``flat_params``: ``_step_tree``'s form with
   M's kernels ``[out, in]`` (``_split_kernels``) beside the vector of all the rest (in
   ``ravel_pytree`` order); with ``fold_biases`` M's biases are rows of its kernels.
-  ``fold_biases`` has no default: pass ``TrainConfig.fold_biases`` (True by default)
+  ``fold_biases`` has no default: pass ``PerfConfig.fold_biases`` (True by default)
   to get the layout a training run carries."""
   like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)),
                       params["manipulator"])
@@ -191,25 +187,20 @@ def _step_fn(model_config: ModelConfig, train_config: TrainConfig,
 def _check_no_param_state(opt_state: Any) -> None:
   if any(jnp.ndim(x) for x in jax.tree.leaves(opt_state)):
     raise ValueError("flat_params needs an optimizer without per-parameter state (the "
-                     "paper's rules have none); set TrainConfig.flat_params=False")
-
-
-def resolve_flat_params(train_config: TrainConfig) -> bool:
-  """``train_config.flat_params`` with "auto" resolved for the default JAX backend."""
-  if train_config.flat_params == "auto":  # by measurement: BUILD_NOTES.md, "Speed switches"
-    return AUTO_FLAT_PARAMS.get(jax.default_backend(), True)
-  return bool(train_config.flat_params)
+                     "paper's rules have none); pass perf with flat_params=False")
 
 
 def run_steps(body: Callable, state: TrainState, data: Any, model_config: ModelConfig,
-              train_config: TrainConfig) -> tuple[TrainState, Any]:
+              train_config: TrainConfig, *,
+              perf: perf_lib.PerfConfig | None = None) -> tuple[TrainState, Any]:
   """``body(state, data, step) -> (state, out)`` with ``step`` a training step, on the
-  parameter tree or (``flat_params``) on the parameters in ``flatten_params``' carry for
-  the whole of ``body`` (``TrainState`` in and out as usual)."""
-  if not resolve_flat_params(train_config):
+  parameter tree or (``perf.flat_params``) on the parameters in ``flatten_params``'
+  carry for the whole of ``body`` (``TrainState`` in and out as usual)."""
+  perf = perf_lib.or_resolve(perf)
+  if not perf.flat_params:
     return body(state, data, _step_fn(model_config, train_config))
   _check_no_param_state(state.opt_state)
-  flat = flatten_params(state.params, fold_biases=train_config.fold_biases)
+  flat = flatten_params(state.params, fold_biases=perf.fold_biases)
   state, out = body(state._replace(params=flat.carry), data,
                     _step_fn(model_config, train_config, flat))
   return state._replace(params=flat.to_params(state.params)), out
@@ -225,18 +216,20 @@ def make_train_step(model_config: ModelConfig, train_config: TrainConfig) -> Cal
 
 
 def steps_body(sample_fn: Callable, num_steps: int, train_config: TrainConfig,
-               k_augment: jax.Array) -> Callable:
+               k_augment: jax.Array, *, perf: perf_lib.PerfConfig | None = None) -> Callable:
   """``body(state, data, step) -> (state, losses)``: ``num_steps`` applications of the
   training step ``step`` (``run_steps`` passes it) in a ``lax.scan``, batch ``t`` drawn
   as ``sample_fn(data, step_key(k_augment, t))``; ``losses`` holds one value per step.
 
-  With ``train_config.sample_ahead = K > 0`` the batches of K steps at a time are
+  With ``perf.sample_ahead = K > 0`` the batches of K steps at a time are
   drawn by one ``vmap`` of ``sample_fn`` over those steps' keys before the steps run
   (many small sampling ops become a few large ones); the keys, and so the batches,
   are those of sampling inside each step. ``k_augment`` is a seed's "augment" stream
   key: a constant (``make_train_steps``) or traced (one per seed, ``multi``).
+  ``train_config`` is not read: the training step comes from ``run_steps``.
   """
-  ahead = min(train_config.sample_ahead, num_steps)
+  del train_config
+  ahead = min(perf_lib.or_resolve(perf).sample_ahead, num_steps)
 
   def sampling_inside(state: TrainState, data: Any, step: Callable):
     def body(state, _):
@@ -263,7 +256,8 @@ def steps_body(sample_fn: Callable, num_steps: int, train_config: TrainConfig,
 
 
 def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
-                     sample_fn: Callable, num_steps: int) -> Callable:
+                     sample_fn: Callable, num_steps: int, *,
+                     perf: perf_lib.PerfConfig | None = None) -> Callable:
   """Jitted ``train_steps(state, data) -> (state, losses)``: ``num_steps`` steps in a
   ``lax.scan`` (``steps_body``), batch ``t`` drawn as ``sample_fn(data, step_key(augment,
   t))`` with ``augment`` the "augment" stream of ``train_config.seed``.
@@ -271,15 +265,17 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   ``data`` is any pytree (e.g. the training split on the device), passed as an
   argument so it is not baked into the program; ``state`` is donated. ``losses``
   holds one value per step: ``{"loss_s": [num_steps], ...}``.
-  ``train_config.sample_ahead`` decides how the batches are drawn (``steps_body``).
-  With ``train_config.flat_params`` (resolved for the default backend if "auto") the
-  steps carry the parameters as one flat vector beside M's stacked kernels
-  (``flatten_params``), the same numbers with one update per carried array instead of
-  one per parameter array.
+  ``perf`` (``emdjax.perf.PerfConfig``; None: ``perf.resolve()``): its
+  ``sample_ahead`` decides how the batches are drawn (``steps_body``); with its
+  ``flat_params`` the steps carry the parameters as one flat vector beside M's stacked
+  kernels (``flatten_params``), the same numbers with one update per carried array
+  instead of one per parameter array.
   """
+  perf = perf_lib.or_resolve(perf)
   body = steps_body(sample_fn, num_steps, train_config,
-                    rng.stream(train_config.seed, "augment"))
-  run = lambda state, data: run_steps(body, state, data, model_config, train_config)
+                    rng.stream(train_config.seed, "augment"), perf=perf)
+  run = lambda state, data: run_steps(body, state, data, model_config, train_config,
+                                      perf=perf)
   return jax.jit(run, donate_argnums=0)
 
 
@@ -322,8 +318,8 @@ def config_dict(experiment: "Experiment") -> dict[str, Any]:
 def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: str) -> None:
   """Raises ValueError listing configuration differences that change the numbers.
 
-  A field the stored configuration lacks counts as its default value. The stored train
-  section's speed-only fields that ``TrainConfig`` lacks
+  A field the stored configuration lacks counts as its default value. The speed-only
+  fields a stored section may name that its config class lacks
   (``emdjax.train.config.SPEED_ONLY_STORED_FIELDS``) are dropped.
   """
   from emdjax.data.config import VoxelConfig  # pylint: disable=g-import-not-at-top
@@ -332,13 +328,11 @@ def check_resumable(stored: dict[str, Any], current: dict[str, Any], workdir: st
                                 ("voxel", VoxelConfig))}
   diffs = []
   for section in ("model", "train", "voxel"):
-    a, b = stored.get(section, {}), current[section]
-    if section == "train":
-      a, b = train_config_dict(a), train_config_dict(b)
+    a = drop_speed_only(section, stored.get(section, {}))
+    b = drop_speed_only(section, current[section])
     a = {**defaults[section], **a} if a else a
     for key in sorted(set(a) | set(b)):
-      if (section == "train" and key in RESUMABLE_FIELDS + RESUMABLE_ROUNDING_FIELDS or
-          section == "model" and key in RESUMABLE_MODEL_FIELDS):
+      if section == "train" and key in RESUMABLE_FIELDS:
         continue
       if a.get(key) != b.get(key):
         diffs.append(f"{section}.{key}: checkpoint {a.get(key)!r}, now {b.get(key)!r}")
@@ -387,7 +381,8 @@ class MetricsLog:
 
 
 def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, workdir: str,
-          *, progress: bool = True, time_limit_s: float | None = None) -> dict[str, Any]:
+          *, progress: bool = True, time_limit_s: float | None = None,
+          perf: perf_lib.PerfConfig | None = None) -> dict[str, Any]:
   """Trains ``experiment`` in ``workdir``, resuming from its last checkpoint if any: the
   training loop (``emdjax.train.multi.train_seeds``) on the one seed
   ``experiment.train.seed`` and this process's first device.
@@ -408,6 +403,9 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
       each jitted call): validate, save the last (and, if improved, the best)
       checkpoint, return. A later call with the same workdir resumes from there.
       The extra validation counts towards the plateau rule like a scheduled one.
+    perf: the speed switches (``emdjax.perf.PerfConfig``: steps per call, validation
+      chunk, batch sampling, flat parameters; None: ``perf.resolve()``); none changes
+      the numbers beyond float rounding.
 
   Returns:
     Summary: ``step``, ``learning_rate``, ``best_val_loss_s``, ``best_step``,
@@ -422,7 +420,7 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
   from emdjax.train import multi  # pylint: disable=g-import-not-at-top
   return multi.train_seeds(experiment, [experiment.train.seed], sample_fn, data, val,
                            [workdir], devices=jax.local_devices()[:1], progress=progress,
-                           time_limit_s=time_limit_s)[0]
+                           time_limit_s=time_limit_s, perf=perf)[0]
 
 
 class DatasetInputs(NamedTuple):
@@ -447,13 +445,14 @@ def for_dataset(experiment: Experiment, data_dir: str) -> Experiment:
       experiment, voxel=dataclasses.replace(experiment.voxel, subdivide=subdivide))
 
 
-def dataset_inputs(experiment: Experiment, data_dir: str,
-                   augment_config: Any = None) -> DatasetInputs:
+def dataset_inputs(experiment: Experiment, data_dir: str, augment_config: Any = None, *,
+                   perf: perf_lib.PerfConfig | None = None) -> DatasetInputs:
   """The training split, validation examples and sampler of a generated dataset.
 
   Hole-free voxel surfaces need mesh points denser than the dataset's grid: the voxel
   subdivision follows the grid spacing of the first (flat) state and is stored with
-  the run's config (``experiment.voxel.subdivide``).
+  the run's config (``experiment.voxel.subdivide``). The sampler searches failure
+  points as ``perf`` says (``augment.sample_batch``).
   """
   from emdjax.data import augment, dataset, voxel  # pylint: disable=g-import-not-at-top
   from emdjax.data import config as data_config  # pylint: disable=g-import-not-at-top
@@ -471,14 +470,15 @@ def dataset_inputs(experiment: Experiment, data_dir: str,
   val, _ = jax.jit(augment.examples, static_argnums=(1, 3))(val_split, voxel_config, 0, num_val)
 
   def sample_fn(split, key):
-    return augment.sample_batch(key, split, voxel_config, augment_config)
+    return augment.sample_batch(key, split, voxel_config, augment_config, perf=perf)
 
   return DatasetInputs(experiment, train_split, val, num_val, sample_fn)
 
 
 def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
                      augment_config: Any = None, *, progress: bool = True,
-                     time_limit_s: float | None = None) -> dict[str, Any]:
+                     time_limit_s: float | None = None,
+                     perf: perf_lib.PerfConfig | None = None) -> dict[str, Any]:
   """``train`` on a generated dataset: the paper's sampler, its whole validation split.
 
   Args:
@@ -489,7 +489,7 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
     workdir: run directory.
     augment_config: ``emdjax.data.config.AugmentConfig`` (default: the paper's).
     progress: show a progress bar.
-    time_limit_s: as in ``train``.
+    time_limit_s, perf: as in ``train``.
 
   Returns:
     ``train``'s summary, plus ``num_val`` (validation examples).
@@ -498,4 +498,4 @@ def train_on_dataset(experiment: Experiment, data_dir: str, workdir: str,
   return multi.train_seeds_on_dataset(experiment, [experiment.train.seed], data_dir,
                                       [workdir], augment_config,
                                       devices=jax.local_devices()[:1], progress=progress,
-                                      time_limit_s=time_limit_s)[0]
+                                      time_limit_s=time_limit_s, perf=perf)[0]
