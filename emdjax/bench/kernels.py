@@ -17,7 +17,6 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 
-from emdjax import perf as perf_lib
 from emdjax import rng
 from emdjax.bench import hlo
 from emdjax.bench.plan import PlanSweep
@@ -78,10 +77,8 @@ def kernels_task(e, *, target: str, grids: Sequence[str], batch_size: int,
         map(int, steps.sample_ahead), steps.search_values(), steps.flat_values(),
         steps.fold_values()):
       # "auto" as the target's platform resolves it, not this machine's.
-      overrides = {f: x for f, x in (("candidate_search", search), ("flat_params", flat))
-                   if x is not None}
-      perf = perf_lib.resolve(platform, sample_ahead=ahead, fold_biases=fold,
-                              steps_per_call=k, **overrides)
+      perf = steps.perf(platform, sample_ahead=ahead, fold_biases=fold, steps_per_call=k,
+                        candidate_search=search, flat_params=flat)
       if steps.repeats_a_row(perf.flat_params, fold):
         continue
       ac = data_config.AugmentConfig(batch_size=batch_size)

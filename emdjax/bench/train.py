@@ -66,9 +66,10 @@ class StepSettings:
                        f"{self.candidate_search}")
     return [None if s == "auto" else s for s in self.candidate_search]
 
-  def perf(self, **values) -> perf_lib.PerfConfig:
-    """``perf.resolve`` with the given fields, those that are None left to it."""
-    return perf_lib.resolve(**{k: x for k, x in values.items() if x is not None})
+  def perf(self, platform: str | None = None, **values) -> perf_lib.PerfConfig:
+    """``perf.resolve(platform)`` with the given fields, those that are None left to
+    it ("auto")."""
+    return perf_lib.resolve(platform, **{k: x for k, x in values.items() if x is not None})
 
   def fold_values(self) -> list[bool]:
     """``fold_biases`` as PerfConfig.fold_biases values."""

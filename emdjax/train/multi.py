@@ -77,9 +77,10 @@ def make_multi_train_steps(model_config: ModelConfig, train_config: TrainConfig,
                            perf: perf_lib.PerfConfig | None = None) -> Callable:
   """Jitted ``steps(states, keys, data) -> (states, losses)`` for stacked seeds.
 
-  Cached: the fields of ``train_config`` that only schedule a run (seed, number
-  of steps, logging, checkpointing) do not make a new program, so a resumed or longer
-  run, or another set of seeds, reuses the compiled one.
+  Cached: the fields of ``train_config`` and ``perf`` that only schedule a run (seed,
+  number of steps, logging, checkpointing, steps per call, validation chunk) do not
+  make a new program, so a resumed or longer run, or another set of seeds, reuses the
+  compiled one.
 
   Args:
     model_config, train_config: the configuration (its seed is not used: each seed's
@@ -97,8 +98,10 @@ def make_multi_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   """
   schedule_free = dataclasses.replace(train_config, seed=0, num_steps=1, log_every=1,
                                       checkpoint_every=1)
+  program_perf = dataclasses.replace(perf_lib.or_resolve(perf), steps_per_call=1,
+                                     eval_batch_size=1)
   return _multi_train_steps(model_config, schedule_free, sample_fn, num_steps, mesh,
-                            perf_lib.or_resolve(perf))
+                            program_perf)
 
 
 @functools.lru_cache(maxsize=32)
