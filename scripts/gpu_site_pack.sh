@@ -7,8 +7,8 @@
 # the last one unpacks everything into $HOME/gpusite (what the .gpuwheels route
 # installs), so later commands use `export PYTHONPATH=$HOME/gpusite:$PYTHONPATH`.
 # Wheels are unzipped as they are (no .data directories in these), minus warp's tests
-# and examples; nothing is compiled here. PIECE_MB caps the piece size (default 61);
-# the pieces are of equal size, leaving room for the working tree and a Warp cache.
+# and examples; nothing is compiled here. PIECE_MB caps the piece size (default: 64
+# less the tracked tree and 4 MiB); the pieces are of equal size.
 set -euo pipefail
 root=$(git rev-parse --show-toplevel)
 cd "$root"
@@ -28,11 +28,13 @@ done
 rm -rf "$tmp/site/warp/tests" "$tmp/site/warp/examples"
 rm -rf .gpusite && mkdir -p .gpusite
 tar cf - -C "$tmp/site" . | xz -T0 -6 > "$tmp/site.tar.xz"
-# As few pieces as PIECE_MB allows, of equal size: the working tree grows with the
-# committed results (3.5 MB of them), and a 61 + 48 MiB split left the first
-# call 64 MiB over-full. Two 54 MiB halves leave ~10 MiB for the tree and a cache.
+# As few pieces as PIECE_MB allows, of equal size. A call carries the piece and the
+# working tree together (64 MiB at most): the default leaves room for the tracked
+# tree as it is now (the shipped model alone is 7.3 MiB) and 4 MiB for a Warp cache
+# and untracked files.
+tree_mib=$(( ($(git ls-files -z | xargs -0 -r stat -c %s | awk "{s += \$1} END {print s + 0}") + 1048575) / 1048576 ))
 total=$(stat -c %s "$tmp/site.tar.xz")
-max=$(( ${PIECE_MB:-61} * 1048576 ))
+max=$(( ${PIECE_MB:-$(( 64 - tree_mib - 4 ))} * 1048576 ))
 count=$(( (total + max - 1) / max ))
 split -b $(( (total + count - 1) / count )) "$tmp/site.tar.xz" "$tmp/site.tar.xz."
 rm "$tmp/site.tar.xz"

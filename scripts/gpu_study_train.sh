@@ -42,7 +42,9 @@ case "$MODE" in
       echo $? > "${log%/*}/rc"' _ "$WORK/study" "${args[@]}" --workers="$workers" \
       ${STUDY_FLAGS:-} --out="$WORK/study" --stem=cloth_study < /dev/null > /dev/null 2>&1 &
     if [ -n "${CONFIG:-}" ]; then
-      WORK="$WORK/train" DEST="$WORK/export" CONFIG="$CONFIG" TRAIN_S="${TRAIN_S:-600}" \
+      # (bash expands DEST after the WORK assignment before it: name it first.)
+      dest="$WORK/export"
+      WORK="$WORK/train" DEST="$dest" CONFIG="$CONFIG" TRAIN_S="${TRAIN_S:-600}" \
         setsid nohup bash scripts/gpu_train_packed.sh > "$WORK/train.log" 2>&1 < /dev/null &
     fi
     sleep "${WAIT_S:-60}"
