@@ -107,7 +107,7 @@ def make_multi_train_steps(model_config: ModelConfig, train_config: TrainConfig,
 @functools.lru_cache(maxsize=32)
 def _multi_train_steps(model_config, train_config, sample_fn, num_steps, mesh, perf):
   def one(state, k_augment, data):
-    body = trainer.steps_body(sample_fn, num_steps, train_config, k_augment, perf=perf)
+    body = trainer.steps_body(sample_fn, num_steps, k_augment, perf=perf)
     # Each seed's parameters flat, as trainer.make_train_steps carries them.
     return trainer.run_steps(body, state, data, model_config, train_config, perf=perf)
 

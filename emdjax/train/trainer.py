@@ -215,8 +215,8 @@ def make_train_step(model_config: ModelConfig, train_config: TrainConfig) -> Cal
   return jax.jit(_step_fn(model_config, train_config), donate_argnums=0)
 
 
-def steps_body(sample_fn: Callable, num_steps: int, train_config: TrainConfig,
-               k_augment: jax.Array, *, perf: perf_lib.PerfConfig | None = None) -> Callable:
+def steps_body(sample_fn: Callable, num_steps: int, k_augment: jax.Array, *,
+               perf: perf_lib.PerfConfig | None = None) -> Callable:
   """``body(state, data, step) -> (state, losses)``: ``num_steps`` applications of the
   training step ``step`` (``run_steps`` passes it) in a ``lax.scan``, batch ``t`` drawn
   as ``sample_fn(data, step_key(k_augment, t))``; ``losses`` holds one value per step.
@@ -226,9 +226,7 @@ def steps_body(sample_fn: Callable, num_steps: int, train_config: TrainConfig,
   (many small sampling ops become a few large ones); the keys, and so the batches,
   are those of sampling inside each step. ``k_augment`` is a seed's "augment" stream
   key: a constant (``make_train_steps``) or traced (one per seed, ``multi``).
-  ``train_config`` is not read: the training step comes from ``run_steps``.
   """
-  del train_config
   ahead = min(perf_lib.or_resolve(perf).sample_ahead, num_steps)
 
   def sampling_inside(state: TrainState, data: Any, step: Callable):
@@ -272,8 +270,8 @@ def make_train_steps(model_config: ModelConfig, train_config: TrainConfig,
   instead of one per parameter array.
   """
   perf = perf_lib.or_resolve(perf)
-  body = steps_body(sample_fn, num_steps, train_config,
-                    rng.stream(train_config.seed, "augment"), perf=perf)
+  body = steps_body(sample_fn, num_steps, rng.stream(train_config.seed, "augment"),
+                    perf=perf)
   run = lambda state, data: run_steps(body, state, data, model_config, train_config,
                                       perf=perf)
   return jax.jit(run, donate_argnums=0)
