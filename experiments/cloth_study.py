@@ -161,15 +161,15 @@ def main(argv):
            f"{_EXTRA.value:g} s more. Drop: corner 0 lifted to the lift height and let go.",
            "Lowest z: the lowest vertex centre of all outcomes; the table is z = 0 and "
            f"a vertex's collision sphere has radius {configs_[0].radius:g} m, so below 0 "
-           "the cloth is inside the table.",
+           "the cloth is pressed into the table.",
            "world-steps/s: the spread's simulations on this machine (shared cores make it "
            "a rough number).",
            *([f"Screen: every setting first on {_SCREEN.value} tasks; the first setting "
               f"and the {_FINALISTS.value} admissible ones of smallest spread measured again "
               f"on {_TASKS.value} (the rows with {_TASKS.value} tasks); the choice is among "
               "those."] if _SCREEN.value else []),
-           f"Chosen by `cloth_study.choose` (folds flat, falls like the first setting, stays "
-           f"on the table, at most "
+           f"Chosen by `cloth_study.choose` (folds flat, falls like the first setting, at most "
+           f"{1000 * cloth_study.MAX_SINK_M:g} mm deeper into the table, at most "
            f"{cloth_study.MAX_COST}x its cost per manipulation; of those the smallest spread): "
            f"**{chosen}**."]
   paths = tables.write(_OUT.value, _STEM.value, "Cloth settings: repeatability and behaviour",

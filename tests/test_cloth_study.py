@@ -31,13 +31,15 @@ def test_choose_takes_the_most_repeatable_admissible_setting():
   results = {"ref": _result(0.02), "calm": _result(0.001), "calmer_but_hump": _result(
       0.0005, fold_cols=400), "honey": _result(0.0004, fall=0.3), "slow": _result(
           0.0003, wall=20.0), "lands_elsewhere": _result(0.0002, corner=(-0.6, -0.7, 0.005)),
-      "in_the_table": _result(0.0001, lowest=-0.001)}
+      "in_the_table": _result(0.0001, lowest=-0.003)}
   assert cloth_study.choose(results, "ref") == "calm"
   ok = cloth_study.admissible(results["calmer_but_hump"], results["ref"])
   assert ok == {"folds_flat": False, "falls": True, "on_table": True, "cost": True}
   assert cloth_study.admissible(results["in_the_table"], results["ref"]) == {
       "folds_flat": True, "falls": True, "on_table": False, "cost": True}
-  assert cloth_study.lowest(results["in_the_table"]) == -0.001
+  assert cloth_study.lowest(results["in_the_table"]) == -0.003
+  # Within one collision radius below the reference's lowest vertex is on the table.
+  assert cloth_study.admissible(_result(0.0001, lowest=-0.0019), results["ref"])["on_table"]
   unmeasured = copy.deepcopy(results["ref"])
   del unmeasured["folds"]["drop"]["lowest_m"]
   with pytest.raises(ValueError, match="no lowest_m"):

@@ -20,10 +20,11 @@ A forward model can be no better than its simulator is repeatable. For one
 
 Every measurement also records ``lowest_m``, the lowest vertex centre of its outcomes:
 the table is the plane ``z = 0`` and a vertex's collision sphere has radius
-``SimConfig.radius``, so a centre below the plane is cloth inside the table. With
-MuJoCo's pyramidal friction cones a large friction softens the normal contact that
-far (friction 2: -1.2 cm, friction 3: -5 cm), and a cloth held in the table is calm
-for the wrong reason.
+``SimConfig.radius`` (5 mm), so a centre below the plane is cloth pressed into the
+table. With MuJoCo's pyramidal friction cones a large friction softens the normal
+contact: in a scripted corner fold the lowest centre is at +2.7 mm with friction 1,
+-12 mm with friction 2, -3.3 cm with friction 3 (``scripts/probes/table_penetration.py``),
+and a cloth held in the table is calm for the wrong reason.
 
 World-steps per second of each measurement come with it, so the cost of a setting
 is read off the same run.
@@ -218,15 +219,16 @@ def study(config: SimConfig, tasks: int, sequences: int, seed: int = 0,
 
 
 # The rule that picks a setting from a study (``choose``): the cloth must fold about
-# as flat as the first (reference) setting, fall about as fast and stay on the table,
-# at no more than ``MAX_COST`` times its physics cost per manipulation; of those, the
-# most repeatable.
+# as flat as the first (reference) setting, fall about as fast and go no deeper into
+# the table (at most one collision radius more: random manipulations press the
+# default cloth's vertices 6 mm below the plane), at no more than ``MAX_COST`` times
+# its physics cost per manipulation; of those, the most repeatable.
 MAX_FOLD_COLUMNS = 1.10  # half fold after extra settling, vs half the flat cloth's columns
 MAX_EXTRA_TOP_LAYERS = 1  # half fold's top layer, vs the reference's
 MAX_FALL = 1.25  # corner drop's fall time, vs the reference's
 MAX_LANDING_M = 0.03  # corner drop's landing point, from the reference's
 MAX_COST = 1.3  # wall seconds per simulated manipulation, vs the reference's
-MIN_LOWEST_M = 0.0  # lowest vertex centre of every outcome: above the table plane
+MAX_SINK_M = 0.005  # lowest vertex centre of all outcomes, below the reference's
 
 
 def lowest(result: dict) -> float:
@@ -257,7 +259,7 @@ def admissible(result: dict, reference: dict) -> dict[str, bool]:
                      ref["half_fold_settled"]["top_layer"] + MAX_EXTRA_TOP_LAYERS),
       "falls": (fall is not None and ref_fall is not None and fall <= MAX_FALL * ref_fall
                 and landing <= MAX_LANDING_M),
-      "on_table": lowest(result) >= MIN_LOWEST_M,
+      "on_table": lowest(result) >= lowest(reference) - MAX_SINK_M,
       "cost": cost_per_manipulation(result) <= MAX_COST * cost_per_manipulation(reference),
   }
 
