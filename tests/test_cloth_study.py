@@ -1,6 +1,7 @@
 """The cloth study: its measurements on a tiny cloth, its choice rule, its launcher."""
 
 import copy
+import dataclasses
 import pathlib
 import subprocess
 import sys
@@ -168,3 +169,18 @@ def test_launcher_refuses_a_bad_setting_at_once(tmp_path):
   assert "dampng" in proc.stderr and "Traceback" not in proc.stderr
   assert time.perf_counter() - t < 60
   assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_default_damping_keeps_a_small_cloth_repeatable():
+  # 12 random two-step tasks on an 11 x 11 cloth (C MuJoCo, bit-deterministic): with the
+  # default elasticity damping the outcome spread under a 1e-7 m start perturbation is
+  # 0.0123 and nothing diverges; undamped it is 0.0301 and 3 of 36 simulations blow up
+  # (experiments/results/cpu/cloth_study.md has the full-size study).
+  damped = SimConfig(grid=11)
+  assert damped.damping > 0
+  calm = cloth_study.perturbation_spread(backends.make_simulator(damped, "cpu"), 12)
+  assert calm["binary"]["mean"] < 0.02 and calm["diverged"] == 0, calm
+  undamped = dataclasses.replace(damped, damping=0.0)
+  wild = cloth_study.perturbation_spread(backends.make_simulator(undamped, "cpu"), 12)
+  assert wild["binary"]["mean"] > 0.02, wild

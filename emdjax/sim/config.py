@@ -41,7 +41,12 @@ class SimConfig:
   young: float = 1e5
   poisson: float = 0.0
   thickness: float = 1e-3
-  damping: float = 0.0  # flex elasticity damping (stiffness-proportional), seconds
+  # Flex elasticity damping (stiffness-proportional), seconds: chosen by
+  # experiments/cloth_study.py (60 tasks, C MuJoCo): 1.6x less outcome spread under a
+  # 1e-7 m start perturbation than 0 and a 1.45x lower rerun floor, the half fold as
+  # flat, at 1.06x the cost; more damping leaves the fold a hump (BUILD_NOTES.md,
+  # "Repeatability"). A recorded config names its own value.
+  damping: float = 0.01
   # Linear drag on every vertex, 1/s: each vertex's slide joints get damping
   # ``velocity_damping * mass / V`` (N s/m), so a free vertex's speed decays as
   # ``exp(-velocity_damping * t)`` (Blender's "velocity damping" plays this part).
