@@ -18,13 +18,13 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _result(spread, fold_cols=290, top=5, fall=0.144, corner=(-0.7, -0.7, 0.005), wall=10.0,
-            lowest=0.003):
+            lowest=0.003, corner_error=0.01):
   return {"spread": {"binary": {"mean": spread}, "wall_s": wall, "tasks": 10,
                      "lowest_m": 0.004},
           "folds": {"flat": {"columns": 576, "top_layer": 1},
                     "half_fold": {"columns": fold_cols, "top_layer": top, "lowest_m": 0.004},
                     "half_fold_settled": {"columns": fold_cols, "top_layer": top,
-                                          "lowest_m": lowest},
+                                          "lowest_m": lowest, "corner_error_m": corner_error},
                     "drop": {"fall_s": fall, "corner_m": list(corner), "lowest_m": 0.004}}}
 
 
@@ -32,13 +32,15 @@ def test_choose_takes_the_most_repeatable_admissible_setting():
   results = {"ref": _result(0.02), "calm": _result(0.001), "calmer_but_hump": _result(
       0.0005, fold_cols=400), "honey": _result(0.0004, fall=0.3), "slow": _result(
           0.0003, wall=20.0), "lands_elsewhere": _result(0.0002, corner=(-0.6, -0.7, 0.005)),
-      "in_the_table": _result(0.0001, lowest=-0.003)}
+      "in_the_table": _result(0.0001, lowest=-0.003),
+      "creeps_back": _result(0.00005, corner_error=0.041)}
   assert cloth_study.choose(results, "ref") == "calm"
   ok = cloth_study.admissible(results["calmer_but_hump"], results["ref"])
   assert ok == {"folds_flat": False, "falls": True, "on_table": True, "cost": True}
   assert cloth_study.admissible(results["in_the_table"], results["ref"]) == {
       "folds_flat": True, "falls": True, "on_table": False, "cost": True}
   assert cloth_study.lowest(results["in_the_table"]) == -0.003
+  assert not cloth_study.admissible(results["creeps_back"], results["ref"])["folds_flat"]
   # Within one collision radius below the reference's lowest vertex is on the table.
   assert cloth_study.admissible(_result(0.0001, lowest=-0.0019), results["ref"])["on_table"]
   unmeasured = copy.deepcopy(results["ref"])
@@ -108,6 +110,7 @@ def test_fold_checks_half_fold_halves_the_tiny_cloth():
   flat = out["flat"]["columns"]
   for key in ("half_fold", "half_fold_settled"):
     assert 0.4 * flat < out[key]["columns"] < 0.7 * flat, out
+    assert 0.0 <= out[key]["corner_error_m"] < SimConfig().size, out
   assert out["drop"]["fall_s"] is not None and 0.05 < out["drop"]["fall_s"] < 0.5
   # The dropped corner lands near where it was lifted (it was not moved).
   assert np.linalg.norm(np.subtract(out["drop"]["corner_m"][:2], [-0.7, -0.7])) < 0.05
@@ -172,13 +175,12 @@ def test_launcher_refuses_a_bad_setting_at_once(tmp_path):
 
 
 @pytest.mark.slow
-def test_default_damping_keeps_a_small_cloth_repeatable():
-  # 12 random two-step tasks on an 11 x 11 cloth (C MuJoCo, bit-deterministic): with the
-  # default elasticity damping the outcome spread under a 1e-7 m start perturbation is
+def test_elasticity_damping_keeps_a_small_cloth_repeatable():
+  # 12 random two-step tasks on an 11 x 11 cloth (C MuJoCo, bit-deterministic): with
+  # elasticity damping 0.01 the outcome spread under a 1e-7 m start perturbation is
   # 0.0123 and nothing diverges; undamped it is 0.0301 and 3 of 36 simulations blow up
   # (experiments/results/cpu/cloth_study.md has the full-size study).
-  damped = SimConfig(grid=11)
-  assert damped.damping > 0
+  damped = SimConfig(grid=11, damping=0.01)
   calm = cloth_study.perturbation_spread(backends.make_simulator(damped, "cpu"), 12)
   assert calm["binary"]["mean"] < 0.02 and calm["diverged"] == 0, calm
   undamped = dataclasses.replace(damped, damping=0.0)

@@ -175,7 +175,8 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
 
   Returns:
     ``half_fold``: ``columns``, ``top_layer``, ``end_speed``, ``lowest_m`` (lowest vertex
-    z) after the normal settle; ``half_fold_settled``: the same after
+    z), ``corner_error_m`` (farther grasped corner from its target, xy) after the
+    normal settle; ``half_fold_settled``: the same after
     ``extra_settle_s`` more seconds; ``flat``: the flat cloth's columns and top layer;
     ``drop``: ``fall_s`` (from release until the corner is within 1 cm of the rest
     height, None if it never is), ``corner_m`` (where the corner comes to rest, world
@@ -186,13 +187,19 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
   out = {"flat": dict(zip(("columns", "top_layer"), coverage(flat[0], vc)))}
   extra = int(np.ceil(extra_settle_s / config.frame_dt))
   action = _half_fold_action(config)
+  # The two grasped corners and where the fold puts them.
+  corners = [int(np.argmin(np.linalg.norm(flat[0, :, :2] - g, axis=-1)))
+             for g in (action[0, 0:2], action[0, 2:4])]
+  targets = flat[0, corners, :2] + action[0, 4:6]
   for name, c in (("half_fold", config),
                   ("half_fold_settled",
                    dataclasses.replace(config, settle_frames=config.settle_frames + extra))):
     r = backends.make_simulator(c, "cpu").simulate(flat, action)
     cols, top = coverage(r.vertices[0], vc)
     out[name] = {"columns": cols, "top_layer": top, "end_speed": float(r.max_speed[0]),
-                 "lowest_m": float(r.vertices[0, :, 2].min())}
+                 "lowest_m": float(r.vertices[0, :, 2].min()),
+                 "corner_error_m": float(np.linalg.norm(
+                     r.vertices[0, corners, :2] - targets, axis=-1).max())}
   h = config.size / 2
   sim = backends.make_simulator(config, "cpu")
   result, rec = sim.trajectory(flat, np.array([[-h, -h, -h, -h, 0.0, 0.0]]), every=1)
@@ -229,6 +236,10 @@ MAX_FALL = 1.25  # corner drop's fall time, vs the reference's
 MAX_LANDING_M = 0.03  # corner drop's landing point, from the reference's
 MAX_COST = 1.3  # wall seconds per simulated manipulation, vs the reference's
 MAX_SINK_M = 0.005  # lowest vertex centre of all outcomes, below the reference's
+# Half fold after extra settling: the grasped corners end at most this much farther
+# from their targets than the reference's (undamped 21 x 21 cloth: 9.5 cm; damping
+# 0.01: 14.5 cm, and it fails tests/test_sim.py's fold checks).
+MAX_EXTRA_CORNER_ERROR_M = 0.03
 
 
 def lowest(result: dict) -> float:
@@ -256,7 +267,9 @@ def admissible(result: dict, reference: dict) -> dict[str, bool]:
   return {
       "folds_flat": (f["half_fold_settled"]["columns"] <= MAX_FOLD_COLUMNS * half and
                      f["half_fold_settled"]["top_layer"] <=
-                     ref["half_fold_settled"]["top_layer"] + MAX_EXTRA_TOP_LAYERS),
+                     ref["half_fold_settled"]["top_layer"] + MAX_EXTRA_TOP_LAYERS and
+                     f["half_fold_settled"].get("corner_error_m", np.inf) <=
+                     ref["half_fold_settled"]["corner_error_m"] + MAX_EXTRA_CORNER_ERROR_M),
       "falls": (fall is not None and ref_fall is not None and fall <= MAX_FALL * ref_fall
                 and landing <= MAX_LANDING_M),
       "on_table": lowest(result) >= lowest(reference) - MAX_SINK_M,

@@ -41,12 +41,11 @@ class SimConfig:
   young: float = 1e5
   poisson: float = 0.0
   thickness: float = 1e-3
-  # Flex elasticity damping (stiffness-proportional), seconds: chosen by
-  # experiments/cloth_study.py (60 tasks, C MuJoCo): 1.6x less outcome spread under a
-  # 1e-7 m start perturbation than 0 and a 1.45x lower rerun floor, the half fold as
-  # flat, at 1.06x the cost; more damping leaves the fold a hump (BUILD_NOTES.md,
-  # "Repeatability"). A recorded config names its own value.
-  damping: float = 0.01
+  # Flex elasticity damping (stiffness-proportional), seconds. 0.01 makes the cloth
+  # 1.6x more repeatable (experiments/cloth_study.py, 60 tasks) but fails the fold
+  # checks: a released half fold's corners creep back 9-10 cm and a corner fold lands
+  # 5 cm off (BUILD_NOTES.md, "Repeatability"), so the default stays undamped.
+  damping: float = 0.0
   # Linear drag on every vertex, 1/s: each vertex's slide joints get damping
   # ``velocity_damping * mass / V`` (N s/m), so a free vertex's speed decays as
   # ``exp(-velocity_damping * t)`` (Blender's "velocity damping" plays this part).
