@@ -65,7 +65,8 @@ def _checks():
 
 _HEADER = ["setting", "tasks", "spread binary", "spread max", "spread RMS (cm)",
            "rerun floor binary", "first step vs flat", "half fold columns", "top layer",
-           "+settle columns", "+settle top", "fall (s)", "landing vs first (cm)",
+           "+settle columns", "+settle top", "+settle corner error (cm)", "fall (s)",
+           "landing vs first (cm)",
            "lowest z (mm)", "world-steps/s"]
 
 
@@ -77,7 +78,7 @@ def _row(name: str, r: dict, ref_corner: np.ndarray) -> list:
           r["rerun"]["binary_error"]["mean"] if "rerun" in r else "-",
           s["first_step_change"], f["half_fold"]["columns"], f["half_fold"]["top_layer"],
           f["half_fold_settled"]["columns"], f["half_fold_settled"]["top_layer"],
-          f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref_corner)), 2),
+          round(100 * f["half_fold_settled"]["corner_error_m"], 1), f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref_corner)), 2),
           round(1000 * cloth_study.lowest(r), 1), round(s["world_steps_per_s"], 1)]
 
 

@@ -13,10 +13,11 @@ A forward model can be no better than its simulator is repeatable. For one
   start (``emdjax.eval.fidelity.compare``): the floor of Table 4's "dataset actions"
   row for one step.
 * ``fold_checks``: a scripted half fold (both corners of the ``-x`` edge moved one
-  cloth side in ``+x``) scored by covered voxel columns and top layer, after the
-  normal settle and after ``extra_settle_s`` more; and a corner lifted to the lift
-  height and let go, scored by where it lands and how long its fall takes. Damping
-  that turns the cloth to honey shows in both.
+  cloth side in ``+x``) scored by covered voxel columns, top layer and how far the
+  grasped corners end from their targets, after the normal settle and after
+  ``extra_settle_s`` more; and a corner lifted to the lift height and let go, scored
+  by where it lands and how long its fall takes. Damping that turns the cloth to
+  honey shows in both.
 
 Every measurement also records ``lowest_m``, the lowest vertex centre of its outcomes:
 the table is the plane ``z = 0`` and a vertex's collision sphere has radius
@@ -226,7 +227,8 @@ def study(config: SimConfig, tasks: int, sequences: int, seed: int = 0,
 
 
 # The rule that picks a setting from a study (``choose``): the cloth must fold about
-# as flat as the first (reference) setting, fall about as fast and go no deeper into
+# as flat as the first (reference) setting, its corners about as near their targets,
+# fall about as fast and go no deeper into
 # the table (at most one collision radius more: random manipulations press the
 # default cloth's vertices 6 mm below the plane), at no more than ``MAX_COST`` times
 # its physics cost per manipulation; of those, the most repeatable.
@@ -268,7 +270,7 @@ def admissible(result: dict, reference: dict) -> dict[str, bool]:
       "folds_flat": (f["half_fold_settled"]["columns"] <= MAX_FOLD_COLUMNS * half and
                      f["half_fold_settled"]["top_layer"] <=
                      ref["half_fold_settled"]["top_layer"] + MAX_EXTRA_TOP_LAYERS and
-                     f["half_fold_settled"].get("corner_error_m", np.inf) <=
+                     f["half_fold_settled"]["corner_error_m"] <=
                      ref["half_fold_settled"]["corner_error_m"] + MAX_EXTRA_CORNER_ERROR_M),
       "falls": (fall is not None and ref_fall is not None and fall <= MAX_FALL * ref_fall
                 and landing <= MAX_LANDING_M),

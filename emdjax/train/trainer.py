@@ -386,24 +386,9 @@ def train(experiment: "Experiment", sample_fn: Callable, data: Any, val: Any, wo
   ``experiment.train.seed`` and this process's first device.
 
   Args:
-    experiment: the configuration (``emdjax.configs.experiment(name)``, possibly
-      ``dataclasses.replace``-d); ``experiment.train`` sets the schedule.
-    sample_fn: ``sample_fn(data, key) -> batch`` with ``s_before`` [B, X, Y, Z],
-      ``action`` [B, A], ``s_after`` [B, X, Y, Z]; jittable (it runs inside the
-      step), e.g. ``lambda split, key: augment.sample_batch(key, split, voxel_cfg,
-      augment_cfg)``.
-    data: the pytree ``sample_fn`` samples from (put on the device once).
-    val: the validation examples, an object with ``s_before`` [N, X, Y, Z],
-      ``action`` [N, A], ``s_after`` [N, X, Y, Z].
+    experiment, sample_fn, data, val, progress, time_limit_s, perf: as
+      ``multi.train_seeds``'s (``experiment.train`` sets the schedule).
     workdir: run directory (checkpoints, metrics.jsonl, curves.png).
-    progress: show a tqdm progress bar.
-    time_limit_s: stop cleanly once this much wall time has passed (checked after
-      each jitted call): validate, save the last (and, if improved, the best)
-      checkpoint, return. A later call with the same workdir resumes from there.
-      The extra validation counts towards the plateau rule like a scheduled one.
-    perf: the speed switches (``emdjax.perf.PerfConfig``: steps per call, validation
-      chunk, batch sampling, flat parameters; None: ``perf.resolve()``); none changes
-      the numbers beyond float rounding.
 
   Returns:
     Summary: ``step``, ``learning_rate``, ``best_val_loss_s``, ``best_step``,
