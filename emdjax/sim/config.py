@@ -44,7 +44,7 @@ class SimConfig:
   # Flex elasticity damping (stiffness-proportional), seconds. 0.01 makes the cloth
   # 1.6x more repeatable (experiments/cloth_study.py, 60 tasks) but fails the fold
   # checks: a released half fold's corners creep back 9-10 cm and a corner fold lands
-  # 5 cm off (BUILD_NOTES.md, "Repeatability"), so the default stays undamped.
+  # 5 cm off (BUILD_NOTES.md, "Repeatability"), so the default is undamped.
   damping: float = 0.0
   # Linear drag on every vertex, 1/s: each vertex's slide joints get damping
   # ``velocity_damping * mass / V`` (N s/m), so a free vertex's speed decays as
