@@ -26,6 +26,7 @@ from absl import flags
 
 from emdjax import _cli
 from emdjax.eval import cloth_study, tables
+from emdjax.sim import cloth
 from emdjax.sim.config import SimConfig
 
 _SETTINGS = flags.DEFINE_multi_string(
@@ -51,7 +52,9 @@ _FINALISTS = flags.DEFINE_integer("finalists", 3, "Settings measured again after
 
 def _checks():
   for s in _SETTINGS.value:
-    _cli.check(cloth_study.parse_setting, s)
+    # Compiled once here (milliseconds): a setting MuJoCo refuses stops the study before
+    # any setting's work, not after the others have run.
+    _cli.check(lambda text: cloth.build_model(cloth_study.parse_setting(text)), s)
   _cli.at_least(1, tasks=_TASKS.value, workers=_WORKERS.value)
   _cli.at_least(0, sequences=_SEQUENCES.value, screen_tasks=_SCREEN.value,
                 finalists=_FINALISTS.value)

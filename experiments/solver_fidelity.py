@@ -64,12 +64,14 @@ def main(argv):
   header = ["CG : line search", "binary error mean", "median", "max", "vertex RMS (m)",
             "diverged", "world-steps/s"]
   rows, results = [], {}
+  # The mjx backend needs a fixed batch: all transitions at once unless --batch_size.
+  batch = _BATCH.value or len(data.actions)
   for cg, ls in budgets:
     config = dataclasses.replace(base, solver_iterations=cg, ls_iterations=ls)
-    sim = backends.make_simulator(config, _BACKEND.value, batch_size=_BATCH.value)
+    sim = backends.make_simulator(config, _BACKEND.value, batch_size=batch)
     fidelity.compare(sim, fidelity.Transitions(data.before[:1], data.actions[:1],
                                                data.after[:1], 1), vc)  # compile / warm up
-    r = fidelity.compare(sim, data, vc, _BATCH.value)
+    r = fidelity.compare(sim, data, vc, batch)
     label = f"{cg} : {ls}" + (" (dataset)" if (cg, ls) == (base.solver_iterations,
                                                             base.ls_iterations) else "")
     results[f"{cg}:{ls}"] = r

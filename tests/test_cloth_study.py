@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from emdjax.eval import cloth_study
-from emdjax.sim import backends
+from emdjax.sim import backends, cloth
 from emdjax.sim.config import SimConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -161,6 +161,11 @@ def test_parse_setting():
     launcher.parse_setting("solver_iterations=many")
   with pytest.raises(ValueError, match="damping"):
     launcher.parse_setting("damping=-1")
+  # MuJoCo refuses edge constraints beside elasticity: refused here, before any work.
+  with pytest.raises(ValueError, match="needs young=0"):
+    launcher.parse_setting("edge_equality=true")
+  c = launcher.parse_setting("edge_equality=true,young=0")
+  assert cloth.build_model(c).neq == 1  # one flex edge constraint, and MuJoCo accepts it
 
 
 def test_launcher_refuses_a_bad_setting_at_once(tmp_path):

@@ -72,6 +72,10 @@ def test_bad_value_names_field(cls, field, value):
 def test_cross_field_checks():
   with pytest.raises(ValueError, match="timestep"):
     configs.SimConfig(timestep=0.1, frame_dt=0.04)
+  with pytest.raises(ValueError, match="edge_equality=True needs young=0"):
+    configs.SimConfig(edge_equality=True)
+  with pytest.raises(ValueError, match="young must be > 0"):
+    configs.SimConfig(young=0.0)
   with pytest.raises(ValueError, match="failures_per_batch"):
     configs.AugmentConfig(batch_size=4, failures_per_batch=5)
   with pytest.raises(ValueError, match="step_init"):

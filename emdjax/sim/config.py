@@ -62,7 +62,9 @@ class SimConfig:
   solver: str = "CG"  # MuJoCo Warp supports CG and Newton for flex
   integrator: str = "discrete"  # MuJoCo 4.0 rejects flex elasticity under implicit*
   elastic2d: str = "both"  # "none", "bend", "stretch" or "both"
-  edge_equality: bool = False  # edge-length equality constraints
+  # Edge-length equality constraints instead of elasticity: MuJoCo allows a flex one or
+  # the other, so edge_equality=True needs young=0 (an inextensible cloth, no bending).
+  edge_equality: bool = False
   margin: float = 0.0  # contact margin, metres
   contact_timeconst: float = 0.02  # contact solref time constant, seconds
   selfcollide: bool = True
@@ -75,10 +77,10 @@ class SimConfig:
   def __post_init__(self):
     v.integer_at_least(self, "grid", 3)
     v.positive(self, "size", "frame_dt", "lift_height", "speed", "pick_radius",
-               "timestep", "mass", "young", "thickness", "radius", "max_abs_coord",
+               "timestep", "mass", "thickness", "radius", "max_abs_coord",
                "rest_speed")
-    v.non_negative(self, "rest_height", "damping", "velocity_damping", "friction", "poisson",
-                   "margin")
+    v.non_negative(self, "rest_height", "young", "damping", "velocity_damping", "friction",
+                   "poisson", "margin")
     v.positive(self, "tolerance", "contact_timeconst")
     v.one_of(self, "solver", ("CG", "Newton"))
     v.one_of(self, "cone", ("pyramidal", "elliptic"))
@@ -94,6 +96,13 @@ class SimConfig:
       raise ValueError(
           f"SimConfig.timestep ({self.timestep}) must not exceed SimConfig.frame_dt "
           f"({self.frame_dt})")
+    if self.edge_equality and self.young > 0:
+      raise ValueError(
+          f"SimConfig.edge_equality=True needs young=0 (got young={self.young}): MuJoCo "
+          "does not allow flex edge constraints beside flex elasticity")
+    if not self.edge_equality and self.young == 0:
+      raise ValueError("SimConfig.young must be > 0 (or edge_equality=True holds the "
+                       "cloth together instead)")
     if self.poisson >= 0.5:
       raise ValueError(f"SimConfig.poisson must be < 0.5, got {self.poisson}")
 
