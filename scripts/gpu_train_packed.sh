@@ -16,10 +16,14 @@
 # (test,train), TRAIN_FLAGS (extra train.py flags; they come last, so they win),
 # EVAL_EVERY / CKPT_EVERY / LOG_EVERY (10000 / 10000 / 2000 batches), TRAIN_XLA_FLAGS
 # (XLA_FLAGS for training only), DATA (a dataset directory used as it is instead of
-# unpacking PACKED) and RESULTS_TGZ (1; 0 leaves the results in $WORK/results only).
+# unpacking PACKED), RESULTS_TGZ (1; 0 leaves the results in $WORK/results only) and
+# LAST (1: also DEST/last/CONFIG_last.tgz.*, the newest periodic checkpoint; at home
+# unpack both into one run directory, then scripts/gpu_run_pack.sh carries it back).
 # scripts/gpu_pipeline.sh runs its training stage through this script (DATA, 2,500-batch
 # intervals, RESULTS_TGZ=0, DEST=$WORK/export).
-# A second call on the same warm machine resumes the run in $WORK (same flags).
+# A second call on the same warm machine resumes the run in $WORK (same flags). RESUME
+# (a directory of a run's pieces, scripts/gpu_run_pack.sh's $HOME/carried_run) resumes a
+# run brought home from an earlier machine: unpacked into the run directory first.
 set -u
 source "$(dirname "${BASH_SOURCE[0]}")/pieces.sh"
 cd "$(dirname "$0")/.."
@@ -39,6 +43,15 @@ elif [ -z "$DATA" ] && [ ! -f "$PACKED/meta.json" ]; then
     "--src=DATASET --dst=$PACKED, then carry it)" >&2
   exit 2
 fi
+run="$WORK/runs/$CONFIG"
+if [ -n "${RESUME:-}" ] && [ ! -d "$run/checkpoints" ]; then
+  want=$(cat "$RESUME/count" 2>/dev/null || echo "?")
+  have=$(ls "$RESUME" 2>/dev/null | grep -c '^run\.tgz\.' || true)
+  if [ "$have" != "$want" ]; then
+    echo "gpu_train_packed: RESUME=$RESUME holds $have of $want pieces of the run" >&2
+    exit 2
+  fi
+fi
 R="$WORK/results"
 mkdir -p "$R" "$DEST"
 start=$(date +%s)
@@ -55,7 +68,10 @@ if [ -z "$DATA" ]; then
     say "unpack rc=$? $(tail -n 1 "$R/unpack.log" | cut -c1-200)"
   fi
 fi
-run="$WORK/runs/$CONFIG"
+if [ -n "${RESUME:-}" ] && [ ! -d "$run/checkpoints" ]; then
+  mkdir -p "$run" && cat "$RESUME"/run.tgz.* | tar xzf - -C "$run"
+  say "carried run unpacked: $(ls "$run/checkpoints/last" | tr '\n' ' ')"
+fi
 XLA_FLAGS="${TRAIN_XLA_FLAGS:-${XLA_FLAGS:-}}" \
   python3 experiments/train.py --config="$CONFIG" --data="$DATA" --workdir="$run" \
   --time_limit_s="$TRAIN_S" --eval_every="${EVAL_EVERY:-10000}" \
@@ -73,5 +89,11 @@ say "evaluate prediction rc=$rc"
 cat "$R/table3.md" 2>/dev/null | head -30
 pack_results
 tar_pieces "$DEST/ckpt/${CONFIG}_best.tgz" "$run" checkpoints/best metrics.jsonl
+if [ "${LAST:-0}" = 1 ]; then
+  # The newest periodic checkpoint too, for resuming on another machine (its own folder:
+  # C4's two checkpoints are 10 pieces, over one call's 8 files; fetch them apart).
+  last=$(ls "$run/checkpoints/last" | grep -E '^[0-9]+$' | sort -n | tail -n 1)
+  tar_pieces "$DEST/last/${CONFIG}_last.tgz" "$run" "checkpoints/last/$last"
+fi
 say "checkpoint: $(du -sh "$DEST/ckpt" | cut -f1) in $(ls "$DEST/ckpt" | wc -l) pieces"
 exit $rc

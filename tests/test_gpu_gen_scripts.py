@@ -157,6 +157,34 @@ def test_train_packed_brings_table3_and_checkpoint_home(tmp_path):
   from emdjax.eval import runs
   exp, params, _ = runs.load_run(str(home))
   assert exp.name.startswith("C4") and params is not None
+  # Resuming on another machine: the run packed here (scripts/gpu_run_pack.sh), its
+  # pieces collected by their install.sh in a fresh HOME, and the trainer going on from
+  # step 4 to step 6 in a new WORK.
+  run = tmp_path / "work" / "runs" / "C4"
+  carried = tmp_path / "carried"
+  pack = subprocess.run(["bash", os.path.join(ROOT, "scripts", "gpu_run_pack.sh"), str(run),
+                         str(carried)], env=env, capture_output=True, text=True, timeout=120)
+  assert pack.returncode == 0 and pack.stdout.strip() == "1", pack.stdout + pack.stderr
+  home2 = tmp_path / "home2"
+  inst = subprocess.run(["bash", str(carried / "p1" / "install.sh")], capture_output=True,
+                        text=True, env={**env, "HOME": str(home2)})
+  assert "carried run pieces: 1 of 1" in inst.stdout, inst.stdout + inst.stderr
+  env3 = {**env, "HOME": str(home2), "WORK": str(tmp_path / "work3"),
+          "DEST": str(tmp_path / "out_resume"), "RESUME": str(home2 / "carried_run"),
+          "LAST": "1", "TRAIN_FLAGS": flags.replace("--num_steps=4", "--num_steps=6")}
+  out = _run("gpu_train_packed.sh", env3)
+  assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+  assert "carried run unpacked: 4" in out.stdout
+  with open(tmp_path / "work3" / "runs" / "C4" / "metrics.jsonl") as f:
+    steps = [json.loads(line)["step"] for line in f]
+  assert steps[0] <= 4 and max(steps) == 6, steps  # the carried rows, then steps 5-6
+  assert os.listdir(tmp_path / "out_resume" / "last") == ["C4_last.tgz.aa"]
+  # A carried run missing a piece is refused before any work.
+  (home2 / "carried_run" / "count").write_text("2")
+  env3["WORK"], env3["DEST"] = str(tmp_path / "work4"), str(tmp_path / "out4")
+  out = _run("gpu_train_packed.sh", env3)
+  assert out.returncode == 2 and "holds 1 of 2 pieces" in out.stderr
+  assert not (tmp_path / "out4").exists()
   # The pipeline's route (gpu_pipeline.sh): a dataset directory used as it is, the
   # intervals as settings, the results left in $WORK/results and no tarball in DEST.
   work2, dest2 = tmp_path / "work2", tmp_path / "out_pipe"
