@@ -39,6 +39,8 @@ _MAX_STEPS = flags.DEFINE_integer("max_steps", None, "plan_auto's longest plan (
                                   "the longest scripted plan).")
 _BUDGET = flags.DEFINE_string("plan_budget", None, "iRprop- search budget "
                               "INSTANCESxITERATIONS[pPATIENCE][rSTALL_RTOL] (default: the run's).")
+_GRASP = flags.DEFINE_float("grasp_on_cloth", 0.0, "Weight of the grasp-on-cloth cost "
+                            "(beyond the paper; 0: the paper's planning loss).")
 _BACKEND = flags.DEFINE_enum("backend", "cpu", ["cpu", "mjx"], "Simulator backend.")
 _BATCH = flags.DEFINE_integer("batch_size", None, "Simulator worlds per call (mjx).")
 _OUT = flags.DEFINE_string("out", "experiments/results", "Output directory.")
@@ -69,6 +71,8 @@ def _checks():
     except FileExistsError as e:
       raise app.UsageError(str(e)) from e
   try:
+    from emdjax.eval import reports  # pylint: disable=g-import-not-at-top
+    reports.check_grasp_weight(_GRASP.value)
     fold_planning.check_planners(_PLANNERS.value)
     fold_names = folds.check_names(folds.names() if _FOLDS.value is None else _FOLDS.value)
     if _BUDGET.value is not None:
@@ -118,15 +122,18 @@ def main(argv):
   model = emd.make_model(exp.model)
   results = {}
   for name in _PLANNERS.value:
-    results[name] = fold_planning.evaluate(model, params, exp.voxel, pc, goals, batch_step,
-                                           name, fold_planning.seed_key(_SEED.value),
-                                           max_steps=_MAX_STEPS.value)
+    mode = name if name in ("latent", "voxel") else pc.mode
+    results[name] = fold_planning.evaluate(
+        model, params, exp.voxel, pc, goals, batch_step, name,
+        fold_planning.seed_key(_SEED.value), max_steps=_MAX_STEPS.value,
+        costs=reports.planning_costs(mode, exp.voxel, _GRASP.value))
     print(f"{fold_planning.LABELS[name]}: " + ", ".join(
         f"{g} {r.error:.4f} (nothing {r.nothing:.4f})" for g, r in results[name].items()),
           flush=True)
   header, rows = fold_planning.table(results)
   prov = tables.provenance([_SEED.value], extra={**source, "simulator": _BACKEND.value,
-                                                 "planning": str(pc)})
+                                                 "planning": str(pc),
+                                                 "grasp_on_cloth": _GRASP.value})
   data = {p: {g: {"error": r.error, "nothing": r.nothing, "scripted": r.scripted,
                   "steps": r.steps, "executed_steps": r.executed_steps,
                   "actions": r.actions.tolist(), "plan_seconds": r.plan_seconds}

@@ -131,6 +131,28 @@ def test_every_planner_plans_every_goal(net, name):
     assert [r.calls for r in out.values()] == [((0, 0),), ((0, 1),), ((1, 0), (2, 0))]
 
 
+def _first_grasp_to_target(ctx, target):
+  """A module-level term (planners compile once per term set): first grasp to a point."""
+  return jnp.sum((ctx.actions[0, :2] - target) ** 2)
+
+
+@pytest.mark.parametrize("name", ["latent", "cem", "plan_auto"])
+def test_costs_reach_the_planner(net, name):
+  # With a cost that pulls the first grasp to one point instead of the paper's loss,
+  # every planner's executed first grasps end nearer that point than the paper's.
+  from emdjax.plan import costs as costs_lib  # pylint: disable=g-import-not-at-top
+  model, params = net
+  sc = sampling.from_plan_config(PLAN, population=8, iterations=2, num_elites=2)
+  target = np.array([0.3, -0.2], np.float32)
+  pull = (costs_lib.Cost(_first_grasp_to_target, 1.0, jnp.asarray(target), "pull"),)
+  dist = {}
+  for label, costs in (("paper", None), ("pull", pull)):
+    out = fold_planning.evaluate(model, params, VOXEL, PLAN, GOALS, _lift, name,
+                                 jax.random.key(3), sampling_config=sc, costs=costs)
+    dist[label] = np.mean([np.linalg.norm(r.actions[0, :2] - target) for r in out.values()])
+  assert dist["pull"] < dist["paper"], dist
+
+
 def test_plan_auto_stops_after_a_one_step_plan(net):
   # A large length penalty makes every plan one step long: each goal executes one
   # action, and later rounds simulate nothing.

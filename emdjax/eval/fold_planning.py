@@ -82,7 +82,8 @@ def _padded(fn: Callable, batch: int) -> Callable:
 
 def plan_batch_fn(name: str, model, params, plan_config: plan_config_lib.PlanConfig,
                   batch: int = 1,
-                  sampling_config: plan_config_lib.SamplingConfig | None = None) -> Callable:
+                  sampling_config: plan_config_lib.SamplingConfig | None = None,
+                  costs: Sequence | None = None) -> Callable:
   """``(starts, goals, m, keys) -> PlanResult`` of a fixed-length planner.
 
   Args:
@@ -92,18 +93,19 @@ def plan_batch_fn(name: str, model, params, plan_config: plan_config_lib.PlanCon
       distribution, ``sampling.from_plan_config``).
     batch: rows every call is padded to (one compile per plan length).
     sampling_config: overrides for cem / random (default: ``from_plan_config``).
+    costs: the planning loss's terms (``emdjax.plan.costs``; default: the paper's).
   """
   if name in ("latent", "voxel"):
     pc = dataclasses.replace(plan_config, mode=name)
 
     def fn(starts, goals, m, keys):
-      return planner.plan_batch(model, params, starts, goals, m, keys, pc)
+      return planner.plan_batch(model, params, starts, goals, m, keys, pc, costs=costs)
   elif name in ("cem", "random"):
     sc = sampling_config or sampling.from_plan_config(plan_config, name)
     sc = dataclasses.replace(sc, method=name)
 
     def fn(starts, goals, m, keys):
-      return sampling.sample_plan_batch(model, params, starts, goals, m, keys, sc)
+      return sampling.sample_plan_batch(model, params, starts, goals, m, keys, sc, costs=costs)
   else:
     raise ValueError(f"plan_batch_fn takes a fixed-length planner {PLANNERS[:4]}, got {name!r}")
   return _padded(fn, batch)
@@ -114,8 +116,8 @@ class _UnknownLength:
   rounds left as its longest length, and leaves a goal alone (no simulation, state
   unchanged) after the round that executed the last step of its plan."""
 
-  def __init__(self, model, params, plan_config, num_goals: int):
-    self.model, self.params, self.config = model, params, plan_config
+  def __init__(self, model, params, plan_config, num_goals: int, costs=None):
+    self.model, self.params, self.config, self.costs = model, params, plan_config, costs
     self.done = np.zeros(num_goals, bool)
     self.executed = np.zeros(num_goals, np.int64)
     self.lengths = np.zeros(num_goals, np.int64)  # the last round's chosen lengths
@@ -128,7 +130,7 @@ class _UnknownLength:
     iterations = np.zeros(b, np.int32)
     for j in np.nonzero(~self.done)[0]:
       r = planner.plan_auto(self.model, self.params, starts[j], goals[j], m, keys[j],
-                            self.config)
+                            self.config, costs=self.costs)
       k = int(r.length)
       self.lengths[j] = k
       plans[j, :k] = np.asarray(r.plan[:k])
@@ -202,7 +204,7 @@ def evaluate(model, params, voxel_config: data_config.VoxelConfig,
              planner_name: str, key: jax.Array, *, max_steps: int | None = None,
              sampling_config: plan_config_lib.SamplingConfig | None = None,
              scripted_step=None, scripted: dict[str, float] | None = None,
-             pad_to: int = 1) -> dict[str, GoalResult]:
+             pad_to: int = 1, costs: Sequence | None = None) -> dict[str, GoalResult]:
   """Plans every goal closed loop with one planner and scores it beside the baselines.
 
   Args:
@@ -225,6 +227,8 @@ def evaluate(model, params, voxel_config: data_config.VoxelConfig,
       shipped with a model); the goals not in it are re-executed.
     pad_to: the planner's batch is at least this (goals of one length share one
       program per length with other ``evaluate`` calls padded alike).
+    costs: the planning loss's terms for this planner (default: the paper's; e.g.
+      ``reports.planning_costs(mode, voxel_config, grasp_on_cloth=10)``).
 
   Returns:
     ``{name: GoalResult}`` in the order of ``goals``.
@@ -257,11 +261,12 @@ def evaluate(model, params, voxel_config: data_config.VoxelConfig,
     goal_in = observe(jnp.asarray(tasks.goal_vertices))
     first_call = len(calls)
     if planner_name == "plan_auto":
-      auto = _UnknownLength(model, params, plan_config, len(names))
+      auto = _UnknownLength(model, params, plan_config, len(names), costs)
       fn, group_key = auto.plan, jax.random.fold_in(key, 0)
       step = auto.wrap(lambda x, a: counted(np.nonzero(~auto.done)[0])(x, a))
     else:
-      fn = plan_batch_fn(planner_name, model, params, plan_config, batch, sampling_config)
+      fn = plan_batch_fn(planner_name, model, params, plan_config, batch, sampling_config,
+                         costs)
       step, group_key = counted(np.arange(len(names))), jax.random.fold_in(key, n)
     run = execute.closed_loop_batch(fn, tasks.start_vertices, goal_in, n, group_key, step,
                                     observe)
