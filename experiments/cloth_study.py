@@ -20,6 +20,7 @@ import concurrent.futures
 import dataclasses
 import multiprocessing
 import os
+import time
 
 import numpy as np
 from absl import flags
@@ -104,6 +105,13 @@ def _study_all(configs_, tasks, sequences, folds=None):
       workers, mp_context=multiprocessing.get_context("spawn")) as pool:
     futures = [pool.submit(cloth_study.study, c, tasks, sequences, _SEED.value, _EPS.value,
                            _EXTRA.value, nthread, f) for c, f in zip(configs_, folds)]
+    # Progress: a line per setting as it finishes (they finish out of order).
+    start, label = time.perf_counter(), {f: cloth_study.label(c) for f, c in zip(futures, configs_)}
+    for k, f in enumerate(concurrent.futures.as_completed(futures), 1):
+      if f.exception() is None:
+        spread = f.result()["spread"]["binary"]["mean"]
+        print(f"  [{k}/{len(futures)}, {time.perf_counter() - start:.0f} s] {label[f]}: "
+              f"spread {spread:.5f}", flush=True)
     return [f.result() for f in futures]
 
 
