@@ -69,9 +69,9 @@ def _checks():
 
 _HEADER = ["setting", "tasks", "spread binary", "spread max", "spread RMS (cm)",
            "rerun floor binary", "first step vs flat", "half fold columns", "top layer",
-           "+settle columns", "+settle top", "+settle corner error (cm)", "fall (s)",
-           "landing vs first (cm)",
-           "lowest z (mm)", "world-steps/s"]
+           "+settle columns", "+settle top", "+settle corner error (cm)",
+           "half fold short (cm)", "corner fold error / drift (cm)", "fall (s)",
+           "landing vs first (cm)", "lowest z (mm)", "world-steps/s"]
 
 
 def _row(name: str, r: dict, ref_corner: np.ndarray) -> list:
@@ -82,7 +82,10 @@ def _row(name: str, r: dict, ref_corner: np.ndarray) -> list:
           r["rerun"]["binary_error"]["mean"] if "rerun" in r else "-",
           s["first_step_change"], f["half_fold"]["columns"], f["half_fold"]["top_layer"],
           f["half_fold_settled"]["columns"], f["half_fold_settled"]["top_layer"],
-          round(100 * f["half_fold_settled"]["corner_error_m"], 1), f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref_corner)), 2),
+          round(100 * f["half_fold_settled"]["corner_error_m"], 1),
+          round(100 * f["half_fold"]["corner_shortfall_m"], 1),
+          f"{100 * f['corner_fold']['corner_error_m']:.1f} / {100 * f['corner_fold']['drift_m']:.1f}",
+          f["drop"]["fall_s"], round(100 * float(np.linalg.norm(corner - ref_corner)), 2),
           round(1000 * cloth_study.lowest(r), 1), round(s["world_steps_per_s"], 1)]
 
 

@@ -18,11 +18,14 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _result(spread, fold_cols=290, top=5, fall=0.144, corner=(-0.7, -0.7, 0.005), wall=10.0,
-            lowest=0.003, corner_error=0.01):
+            lowest=0.003, corner_error=0.01, corner_fold=0.004, shortfall=0.004):
   return {"spread": {"binary": {"mean": spread}, "wall_s": wall, "tasks": 10,
                      "lowest_m": 0.004},
           "folds": {"flat": {"columns": 576, "top_layer": 1},
-                    "half_fold": {"columns": fold_cols, "top_layer": top, "lowest_m": 0.004},
+                    "half_fold": {"columns": fold_cols, "top_layer": top, "lowest_m": 0.004,
+                                  "corner_shortfall_m": shortfall},
+                    "corner_fold": {"corner_error_m": corner_fold, "corner_z_m": 0.008,
+                                    "drift_m": 0.018, "lowest_m": 0.003},
                     "half_fold_settled": {"columns": fold_cols, "top_layer": top,
                                           "lowest_m": lowest, "corner_error_m": corner_error},
                     "drop": {"fall_s": fall, "corner_m": list(corner), "lowest_m": 0.004}}}
@@ -33,12 +36,21 @@ def test_choose_takes_the_most_repeatable_admissible_setting():
       0.0005, fold_cols=400), "honey": _result(0.0004, fall=0.3), "slow": _result(
           0.0003, wall=20.0), "lands_elsewhere": _result(0.0002, corner=(-0.6, -0.7, 0.005)),
       "in_the_table": _result(0.0001, lowest=-0.003),
-      "creeps_back": _result(0.00005, corner_error=0.041)}
+      "creeps_back": _result(0.00005, corner_error=0.041),
+      "corner_misses": _result(0.00004, corner_fold=0.0502),
+      "half_fold_short": _result(0.00003, shortfall=0.09)}
   assert cloth_study.choose(results, "ref") == "calm"
   ok = cloth_study.admissible(results["calmer_but_hump"], results["ref"])
-  assert ok == {"folds_flat": False, "falls": True, "on_table": True, "cost": True}
+  assert ok == {"folds_flat": False, "fold_tests": True, "falls": True, "on_table": True,
+                "cost": True}
   assert cloth_study.admissible(results["in_the_table"], results["ref"]) == {
-      "folds_flat": True, "falls": True, "on_table": False, "cost": True}
+      "folds_flat": True, "fold_tests": True, "falls": True, "on_table": False, "cost": True}
+  # tests/test_sim.py's bounds: a corner fold 5.02 cm off, a half fold 9 cm short.
+  for name in ("corner_misses", "half_fold_short"):
+    assert not cloth_study.admissible(results[name], results["ref"])["fold_tests"], name
+  no_corner_fold = copy.deepcopy(results["ref"])
+  del no_corner_fold["folds"]["corner_fold"]
+  assert not cloth_study.passes_fold_tests(no_corner_fold["folds"])
   assert cloth_study.lowest(results["in_the_table"]) == -0.003
   assert not cloth_study.admissible(results["creeps_back"], results["ref"])["folds_flat"]
   # Within one collision radius below the reference's lowest vertex is on the table.
@@ -116,6 +128,20 @@ def test_fold_checks_half_fold_halves_the_tiny_cloth():
   assert np.linalg.norm(np.subtract(out["drop"]["corner_m"][:2], [-0.7, -0.7])) < 0.05
   for key in ("half_fold", "half_fold_settled", "drop"):  # on the table, not in it
     assert 0.0 < out[key]["lowest_m"] < 0.05, out
+  # The coarse 7 x 7 cloth is too stiff for the corner fold (the default cloth's is
+  # the slow test below); its numbers are recorded.
+  assert all(np.isfinite(x) for x in out["corner_fold"].values()), out["corner_fold"]
+
+
+@pytest.mark.slow
+def test_fold_test_bounds_agree_with_the_simulator_tests():
+  # tests/test_sim.py's fold checks pass for the undamped default cloth and fail for
+  # damping 0.01 (corner fold 5.02 cm off, half fold 12 cm short); the study agrees.
+  ok = cloth_study.fold_checks(SimConfig(), extra_settle_s=0.0)
+  assert cloth_study.passes_fold_tests(ok), ok
+  damped = cloth_study.fold_checks(SimConfig(damping=0.01), extra_settle_s=0.0)
+  assert not cloth_study.passes_fold_tests(damped), damped
+  assert damped["corner_fold"]["corner_error_m"] > cloth_study.MAX_CORNER_FOLD_M
 
 
 def test_velocity_damping_sets_the_vertex_joints():

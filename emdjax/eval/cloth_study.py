@@ -15,9 +15,11 @@ A forward model can be no better than its simulator is repeatable. For one
 * ``fold_checks``: a scripted half fold (both corners of the ``-x`` edge moved one
   cloth side in ``+x``) scored by covered voxel columns, top layer and how far the
   grasped corners end from their targets, after the normal settle and after
-  ``extra_settle_s`` more; and a corner lifted to the lift height and let go, scored
-  by where it lands and how long its fall takes. Damping that turns the cloth to
-  honey shows in both.
+  ``extra_settle_s`` more; ``tests/test_sim.py``'s corner fold (a corner to the
+  centre); and a corner lifted to the lift height and let go, scored by where it
+  lands and how long its fall takes. Damping that turns the cloth to honey shows in
+  them. ``passes_fold_tests`` applies the simulator tests' bounds, so a setting the
+  study admits keeps ``tests/test_sim.py`` green.
 
 Every measurement also records ``lowest_m``, the lowest vertex centre of its outcomes:
 the table is the plane ``z = 0`` and a vertex's collision sphere has radius
@@ -176,9 +178,13 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
 
   Returns:
     ``half_fold``: ``columns``, ``top_layer``, ``end_speed``, ``lowest_m`` (lowest vertex
-    z), ``corner_error_m`` (farther grasped corner from its target, xy) after the
-    normal settle; ``half_fold_settled``: the same after
+    z), ``corner_error_m`` (farther grasped corner from its target, xy) and
+    ``corner_shortfall_m`` (the same along the fold direction only) after the normal
+    settle; ``half_fold_settled``: the same after
     ``extra_settle_s`` more seconds; ``flat``: the flat cloth's columns and top layer;
+    ``corner_fold`` (``tests/test_sim.py``'s: a corner moved to the centre):
+    ``corner_error_m`` (its xy distance from the centre), ``corner_z_m``, ``drift_m``
+    (largest vertex move between the normal settle and three times it), ``lowest_m``;
     ``drop``: ``fall_s`` (from release until the corner is within 1 cm of the rest
     height, None if it never is), ``corner_m`` (where the corner comes to rest, world
     frame) and ``lowest_m``.
@@ -192,6 +198,7 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
   corners = [int(np.argmin(np.linalg.norm(flat[0, :, :2] - g, axis=-1)))
              for g in (action[0, 0:2], action[0, 2:4])]
   targets = flat[0, corners, :2] + action[0, 4:6]
+  direction = action[0, 4:6] / np.linalg.norm(action[0, 4:6])
   for name, c in (("half_fold", config),
                   ("half_fold_settled",
                    dataclasses.replace(config, settle_frames=config.settle_frames + extra))):
@@ -200,8 +207,19 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
     out[name] = {"columns": cols, "top_layer": top, "end_speed": float(r.max_speed[0]),
                  "lowest_m": float(r.vertices[0, :, 2].min()),
                  "corner_error_m": float(np.linalg.norm(
-                     r.vertices[0, corners, :2] - targets, axis=-1).max())}
+                     r.vertices[0, corners, :2] - targets, axis=-1).max()),
+                 "corner_shortfall_m": float(np.abs(
+                     (r.vertices[0, corners, :2] - targets) @ direction).max())}
   h = config.size / 2
+  # tests/test_sim.py's corner fold: a corner to the centre, then three times the settle.
+  corner = np.array([[-h, -h, -h, -h, h, h]])
+  r = backends.make_simulator(config, "cpu").simulate(flat, corner)
+  longer = dataclasses.replace(config, settle_frames=3 * config.settle_frames)
+  r3 = backends.make_simulator(longer, "cpu").simulate(flat, corner)
+  out["corner_fold"] = {"corner_error_m": float(np.linalg.norm(r.vertices[0, 0, :2])),
+                        "corner_z_m": float(r.vertices[0, 0, 2]),
+                        "drift_m": float(np.abs(r3.vertices[0] - r.vertices[0]).max()),
+                        "lowest_m": float(r.vertices[0, :, 2].min())}
   sim = backends.make_simulator(config, "cpu")
   result, rec = sim.trajectory(flat, np.array([[-h, -h, -h, -h, 0.0, 0.0]]), every=1)
   z = rec.frames[int(rec.move_steps[0]):, 0, 0, 2]
@@ -242,13 +260,21 @@ MAX_SINK_M = 0.005  # lowest vertex centre of all outcomes, below the reference'
 # from their targets than the reference's (undamped 21 x 21 cloth: 9.5 cm; damping
 # 0.01: 14.5 cm, and it fails tests/test_sim.py's fold checks).
 MAX_EXTRA_CORNER_ERROR_M = 0.03
+# tests/test_sim.py's fold checks, which a default must pass: the corner fold's corner
+# within 5 cm of the centre and below 10 cm, moving at most 3 cm more in twice the
+# settle; the half fold's grasped corners within 6 cm of their targets along the fold.
+MAX_CORNER_FOLD_M = 0.05
+MAX_CORNER_FOLD_Z_M = 0.1
+MAX_CORNER_DRIFT_M = 0.03
+MAX_HALF_FOLD_CORNER_M = 0.06
 
 
 def lowest(result: dict) -> float:
   """The lowest vertex z of all outcomes of a ``study`` result (metres)."""
   f = result["folds"]
   parts = [result["spread"].get("lowest_m")] + [
-      f[k].get("lowest_m") for k in ("half_fold", "half_fold_settled", "drop")]
+      f[k].get("lowest_m") for k in ("half_fold", "half_fold_settled", "drop")] + (
+      [f["corner_fold"]["lowest_m"]] if "corner_fold" in f else [])
   if any(p is None for p in parts):
     raise ValueError("the study result records no lowest_m (the on-table check needs it)")
   return float(min(parts))
@@ -260,18 +286,32 @@ def cost_per_manipulation(result: dict) -> float:
   return s["wall_s"] / (3 * s["tasks"])
 
 
+def folds_flat(folds: dict, reference: dict) -> bool:
+  """Whether a ``fold_checks`` result's half fold, after the extra settling, is about as
+  flat as the reference's and its corners about as near their targets."""
+  f, ref = folds["half_fold_settled"], reference["half_fold_settled"]
+  return bool(f["columns"] <= MAX_FOLD_COLUMNS * folds["flat"]["columns"] / 2 and
+              f["top_layer"] <= ref["top_layer"] + MAX_EXTRA_TOP_LAYERS and
+              f["corner_error_m"] <= ref["corner_error_m"] + MAX_EXTRA_CORNER_ERROR_M)
+
+
+def passes_fold_tests(folds: dict) -> bool:
+  """Whether a ``fold_checks`` result meets ``tests/test_sim.py``'s fold bounds (False
+  for a result without the corner fold)."""
+  c = folds.get("corner_fold")
+  return bool(c is not None and c["corner_error_m"] <= MAX_CORNER_FOLD_M and
+              c["corner_z_m"] < MAX_CORNER_FOLD_Z_M and c["drift_m"] <= MAX_CORNER_DRIFT_M
+              and folds["half_fold"]["corner_shortfall_m"] <= MAX_HALF_FOLD_CORNER_M)
+
+
 def admissible(result: dict, reference: dict) -> dict[str, bool]:
   """Which of ``choose``'s conditions ``result`` meets against ``reference``."""
   f, ref = result["folds"], reference["folds"]
-  half = f["flat"]["columns"] / 2
   fall, ref_fall = f["drop"]["fall_s"], ref["drop"]["fall_s"]
   landing = np.linalg.norm(np.subtract(f["drop"]["corner_m"], ref["drop"]["corner_m"]))
   return {
-      "folds_flat": (f["half_fold_settled"]["columns"] <= MAX_FOLD_COLUMNS * half and
-                     f["half_fold_settled"]["top_layer"] <=
-                     ref["half_fold_settled"]["top_layer"] + MAX_EXTRA_TOP_LAYERS and
-                     f["half_fold_settled"]["corner_error_m"] <=
-                     ref["half_fold_settled"]["corner_error_m"] + MAX_EXTRA_CORNER_ERROR_M),
+      "folds_flat": folds_flat(f, ref),
+      "fold_tests": passes_fold_tests(f),
       "falls": (fall is not None and ref_fall is not None and fall <= MAX_FALL * ref_fall
                 and landing <= MAX_LANDING_M),
       "on_table": lowest(result) >= lowest(reference) - MAX_SINK_M,
