@@ -7,7 +7,8 @@ By default the pretrained model shipped with the package (``--model``, a reduced
 C4 in bfloat16, ``emdjax.pretrained``) plans the goals shipped beside it: the common
 folds of ``emdjax.sim.folds`` (in half along x and y, both diagonals, a quarter fold,
 a three-step fold) and two tasks of its dataset's test split, each from its start
-state, closed loop (Algorithm 2), executed in C MuJoCo with the dataset's SimConfig.
+state, closed loop (Algorithm 2), executed in C MuJoCo with the dataset's SimConfig,
+planned by CEM (``--planner``; ``latent`` is the paper's iRprop-).
 It prints the binary error to each goal beside doing nothing and the goal's own
 actions re-executed, and writes ``folds_table.md``, ``folds_planned.png`` (start,
 goal, prediction, executed per goal), ``folds_3d.png`` and ``plan_<--gif>.gif`` (the
@@ -62,10 +63,15 @@ _FROM_SCRATCH = flags.DEFINE_bool(
 _MODEL = flags.DEFINE_string("model", "C4-small", "The shipped model (emdjax/pretrained_models).")
 _MODELS_DIR = flags.DEFINE_string("models_dir", None, "Root of shipped models (default: "
                                   "the package's).")
-_PLANNER = flags.DEFINE_string("planner", "latent", "Planner: latent, voxel, cem, random "
-                               "or plan_auto.")
+# CEM by default (beyond the paper): with the shipped model it folds closer to the goals
+# than the paper's iRprop- (mean planned / do nothing 0.64 vs 0.75 over the 8 goals) in
+# half the time on the 2-core CPU (BUILD_NOTES.md, "Pretrained model"); --planner=latent
+# is the paper's planner.
+_PLANNER = flags.DEFINE_string("planner", "cem", "Planner: latent (the paper's iRprop-), "
+                               "voxel, cem, random or plan_auto.")
 _BUDGET = flags.DEFINE_string("plan_budget", None, "iRprop- budget INSTANCESxITERATIONS "
-                              "(default: the model's, the paper's 10x100).")
+                              "for latent / voxel / plan_auto (default: the model's, the "
+                              "paper's 10x100).")
 _GOALS = flags.DEFINE_list("goals", None, "Shipped goals to plan (default: all).")
 _GIF = flags.DEFINE_string("gif", "quarter", "The goal whose executed plan becomes a GIF.")
 _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace the outputs of an earlier run "
