@@ -183,7 +183,8 @@ def main(argv):
               f"and the {_FINALISTS.value} admissible ones of smallest spread measured again "
               f"on {_TASKS.value} (the rows with {_TASKS.value} tasks); the choice is among "
               "those."] if _SCREEN.value else []),
-           f"Chosen by `cloth_study.choose` (folds flat, falls like the first setting, at most "
+           f"Chosen by `cloth_study.choose` (passes tests/test_sim.py's fold bounds, folds "
+           f"flat, falls like the first setting, at most "
            f"{1000 * cloth_study.MAX_SINK_M:g} mm deeper into the table, at most "
            f"{cloth_study.MAX_COST}x its cost per manipulation; of those the smallest spread): "
            f"**{chosen}**."]
