@@ -13,18 +13,16 @@ set -euo pipefail
 source "$(dirname "${BASH_SOURCE[0]}")/pieces.sh"
 run=${1:?usage: gpu_run_pack.sh RUN_DIR [DEST]}
 dest=${2:-.gpudata/resume}
-last=$(ls "$run/checkpoints/last" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -n 1 || true)
+last=$(newest_step "$run")
 if [ -z "$last" ] || [ ! -d "$run/checkpoints/best" ] || [ ! -f "$run/metrics.jsonl" ]; then
   echo "gpu_run_pack: $run is not a resumable run (needs checkpoints/last/<step>," \
     "checkpoints/best and metrics.jsonl)" >&2
   exit 2
 fi
-root=$(git -C "$(dirname "$0")" rev-parse --show-toplevel)
-tree_mib=$(( ($(git -C "$root" ls-files -z | (cd "$root" && xargs -0 -r stat -c %s) |
-  awk '{s += $1} END {print s + 0}') + 1048575) / 1048576 ))
-max_mib=${PIECE_MB:-$(( 64 - tree_mib - 4 ))}
-per_call=$(( max_mib / 15 ))
-[ "$per_call" -ge 1 ] || { echo "gpu_run_pack: PIECE_MB=$max_mib holds no 15 MiB piece" >&2; exit 2; }
+max_mib=${PIECE_MB:-$(carry_mib)}
+per_call=$(( max_mib / PIECE_MIB ))
+[ "$per_call" -ge 1 ] ||
+  { echo "gpu_run_pack: PIECE_MB=$max_mib holds no $PIECE_MIB MiB piece" >&2; exit 2; }
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
 tar_pieces "$tmp/run.tgz" "$run" "checkpoints/last/$last" checkpoints/best metrics.jsonl

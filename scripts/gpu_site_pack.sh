@@ -10,6 +10,7 @@
 # and examples; nothing is compiled here. PIECE_MB caps the piece size (default: 64
 # less the tracked tree and 4 MiB); the pieces are of equal size.
 set -euo pipefail
+source "$(dirname "${BASH_SOURCE[0]}")/pieces.sh"
 root=$(git rev-parse --show-toplevel)
 cd "$root"
 [ -d .gpuwheels ] || { echo "no .gpuwheels/: run ../shared/gpu/stage_wheels.sh first" >&2; exit 2; }
@@ -32,9 +33,8 @@ tar cf - -C "$tmp/site" . | xz -T0 -6 > "$tmp/site.tar.xz"
 # working tree together (64 MiB at most): the default leaves room for the tracked
 # tree as it is now (the shipped model alone is 7.3 MiB) and 4 MiB for a Warp cache
 # and untracked files.
-tree_mib=$(( ($(git ls-files -z | xargs -0 -r stat -c %s | awk "{s += \$1} END {print s + 0}") + 1048575) / 1048576 ))
 total=$(stat -c %s "$tmp/site.tar.xz")
-max=$(( ${PIECE_MB:-$(( 64 - tree_mib - 4 ))} * 1048576 ))
+max=$(( ${PIECE_MB:-$(carry_mib)} * 1048576 ))
 count=$(( (total + max - 1) / max ))
 split -b $(( (total + count - 1) / count )) "$tmp/site.tar.xz" "$tmp/site.tar.xz."
 rm "$tmp/site.tar.xz"

@@ -92,8 +92,7 @@ tar_pieces "$DEST/ckpt/${CONFIG}_best.tgz" "$run" checkpoints/best metrics.jsonl
 if [ "${LAST:-0}" = 1 ]; then
   # The newest periodic checkpoint too, for resuming on another machine (its own folder:
   # C4's two checkpoints are 10 pieces, over one call's 8 files; fetch them apart).
-  last=$(ls "$run/checkpoints/last" | grep -E '^[0-9]+$' | sort -n | tail -n 1)
-  tar_pieces "$DEST/last/${CONFIG}_last.tgz" "$run" "checkpoints/last/$last"
+  tar_pieces "$DEST/last/${CONFIG}_last.tgz" "$run" "checkpoints/last/$(newest_step "$run")"
 fi
 say "checkpoint: $(du -sh "$DEST/ckpt" | cut -f1) in $(ls "$DEST/ckpt" | wc -l) pieces"
 exit $rc
