@@ -122,11 +122,11 @@ def main(argv):
   model = emd.make_model(exp.model)
   results = {}
   for name in _PLANNERS.value:
-    mode = name if name in ("latent", "voxel") else pc.mode
+    costs = reports.planning_costs(fold_planning.planner_mode(name, pc), exp.voxel,
+                                   _GRASP.value)
     results[name] = fold_planning.evaluate(
         model, params, exp.voxel, pc, goals, batch_step, name,
-        fold_planning.seed_key(_SEED.value), max_steps=_MAX_STEPS.value,
-        costs=reports.planning_costs(mode, exp.voxel, _GRASP.value))
+        fold_planning.seed_key(_SEED.value), max_steps=_MAX_STEPS.value, costs=costs)
     print(f"{fold_planning.LABELS[name]}: " + ", ".join(
         f"{g} {r.error:.4f} (nothing {r.nothing:.4f})" for g, r in results[name].items()),
           flush=True)

@@ -213,14 +213,14 @@ def fold_checks(config: SimConfig, extra_settle_s: float = 5.0) -> dict:
   h = config.size / 2
   # tests/test_sim.py's corner fold: a corner to the centre, then three times the settle.
   corner = np.array([[-h, -h, -h, -h, h, h]])
-  r = backends.make_simulator(config, "cpu").simulate(flat, corner)
+  sim = backends.make_simulator(config, "cpu")  # the corner fold's and the drop's
+  r = sim.simulate(flat, corner)
   longer = dataclasses.replace(config, settle_frames=3 * config.settle_frames)
   r3 = backends.make_simulator(longer, "cpu").simulate(flat, corner)
   out["corner_fold"] = {"corner_error_m": float(np.linalg.norm(r.vertices[0, 0, :2])),
                         "corner_z_m": float(r.vertices[0, 0, 2]),
                         "drift_m": float(np.abs(r3.vertices[0] - r.vertices[0]).max()),
                         "lowest_m": float(r.vertices[0, :, 2].min())}
-  sim = backends.make_simulator(config, "cpu")
   result, rec = sim.trajectory(flat, np.array([[-h, -h, -h, -h, 0.0, 0.0]]), every=1)
   z = rec.frames[int(rec.move_steps[0]):, 0, 0, 2]
   landed = np.nonzero(z < config.rest_height + 0.01)[0]

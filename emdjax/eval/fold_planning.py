@@ -80,6 +80,12 @@ def _padded(fn: Callable, batch: int) -> Callable:
   return padded
 
 
+def planner_mode(name: str, plan_config: plan_config_lib.PlanConfig) -> str:
+  """The state-matching mode planner ``name`` plans in: its own for latent and voxel,
+  ``plan_config``'s for the others (as ``plan_batch_fn`` runs them)."""
+  return name if name in ("latent", "voxel") else plan_config.mode
+
+
 def plan_batch_fn(name: str, model, params, plan_config: plan_config_lib.PlanConfig,
                   batch: int = 1,
                   sampling_config: plan_config_lib.SamplingConfig | None = None,
@@ -96,7 +102,7 @@ def plan_batch_fn(name: str, model, params, plan_config: plan_config_lib.PlanCon
     costs: the planning loss's terms (``emdjax.plan.costs``; default: the paper's).
   """
   if name in ("latent", "voxel"):
-    pc = dataclasses.replace(plan_config, mode=name)
+    pc = dataclasses.replace(plan_config, mode=planner_mode(name, plan_config))
 
     def fn(starts, goals, m, keys):
       return planner.plan_batch(model, params, starts, goals, m, keys, pc, costs=costs)
